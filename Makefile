@@ -1,0 +1,36 @@
+# Quick start: `make run` calibrates (solves) on the embedded default; `make test` runs the whole suite.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+STAMP_TEST := $(VENV)/.installed-test
+
+.PHONY: run test lint bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+
+$(STAMP): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e .
+	touch $@
+
+$(STAMP_TEST): pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install --quiet -e '.[test,ur,can]'
+	touch $@ $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/tcpcal solve configs/examples/ur5e-12-poses.json
+
+test: $(STAMP_TEST)
+	$(BIN)/ruff check app drivers tests scripts
+	$(BIN)/python -m pytest -n 2 -q
+
+lint: $(STAMP_TEST)
+	$(BIN)/ruff check app drivers tests scripts
+
+bench: $(STAMP_TEST)
+	$(BIN)/python scripts/bench/accuracy.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache

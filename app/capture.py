@@ -1,0 +1,327 @@
+"""Capture files, ``tcpcal-capture/1`` (``shared/specs/capture-format.md``): read, validate, write.
+
+Reading validates everything a solver relies on and raises :class:`InputError` with one line naming
+the file, the key (with the sample index) and the problem. Writing is atomic (temporary file, fsync,
+rename), so a reader never sees half a file; :class:`CaptureWriter` rewrites the file after every
+sample so that an aborted run leaves a valid capture with every completed sample.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from app.acoustics import SpeedOfSoundModel
+from app.errors import InputError, where
+from app.geometry import MM, Pose
+from app.kinematics import NAMED_MODELS, KinematicsSpec, build_model, named_model, parse_pose_mm, parse_spec
+
+FORMAT = "tcpcal-capture/1"
+MAX_TOF_S = 0.1  # 34 m of air: anything longer is not an echo from this rig
+TEMPERATURE_RANGE_DEGC = (-40.0, 85.0)
+_RIG_KEYS = {"receivers_mm", "speed_of_sound"}
+_ROBOT_KEYS = {"name", "kinematics"}
+_SAMPLE_KEYS = {"joints_deg", "joints_rad", "flange_pose", "tof_s", "temperature_degc", "humidity_rh",
+                "time_unix_s"}
+_TOP_KEYS = {"format", "created_utc", "rig", "robot", "samples"}
+
+
+@dataclass
+class Sample:
+    """One robot pose and what the rig heard there. SI inside: rad, m, s."""
+
+    tof_s: np.ndarray  # (bursts, receivers), NaN where no echo was heard
+    temperature_degc: float
+    joints_rad: np.ndarray | None = None
+    flange_pose: Pose | None = None
+    humidity_rh: float | None = None
+    time_unix_s: float | None = None
+    extra: dict = field(default_factory=dict)  # keys this version does not know, kept on rewrite
+
+
+@dataclass
+class Capture:
+    receivers_m: np.ndarray  # (receivers, 3), rig frame
+    samples: list[Sample]
+    speed_of_sound: SpeedOfSoundModel = field(default_factory=SpeedOfSoundModel)
+    robot_name: str | None = None
+    kinematics: KinematicsSpec | None = None
+    created_utc: str = field(default_factory=lambda: utc_now())
+    extra: dict = field(default_factory=dict)
+    rig_extra: dict = field(default_factory=dict)
+
+    @property
+    def n_receivers(self) -> int:
+        return len(self.receivers_m)
+
+
+def utc_now() -> str:
+    return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+# --------------------------------------------------------------------------------------------- reading
+
+
+class _Reader:
+    """Typed accessors that raise one-line errors naming ``source: key``."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, key: str, problem: str) -> InputError:
+        return InputError(f"{where(self.source, key)}{problem}")
+
+    def number(self, value, key: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise self.fail(key, f"expected a number, got {json.dumps(value)}")
+        if not math.isfinite(value):
+            raise self.fail(key, f"not a finite number ({value})")
+        return float(value)
+
+    def vector(self, value, key: str, length: int | None = None) -> np.ndarray:
+        if not isinstance(value, list) or (length is not None and len(value) != length):
+            want = f"a list of {length} numbers" if length else "a list of numbers"
+            raise self.fail(key, f"expected {want}, got {json.dumps(value)[:60]}")
+        return np.array([self.number(v, f"{key}[{i}]") for i, v in enumerate(value)])
+
+
+def read_capture(path: str | os.PathLike) -> Capture:
+    """Read and validate a capture file."""
+    path = Path(path)
+    source = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{source}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{source}: cannot read: {exc}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{source}: not JSON: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
+    return parse_capture(doc, source, path.parent)
+
+
+def parse_capture(doc, source: str = "<capture>", base_dir: Path | None = None) -> Capture:
+    """Validate a decoded capture document and convert it to SI."""
+    r = _Reader(source)
+    if not isinstance(doc, dict):
+        raise r.fail("", "expected a JSON object at the top level")
+    if doc.get("format") != FORMAT:
+        raise r.fail("format", f"expected {FORMAT!r}, got {json.dumps(doc.get('format'))}")
+    rig = doc.get("rig")
+    if not isinstance(rig, dict):
+        raise r.fail("rig", "missing or not an object")
+    receivers = _receivers(r, rig.get("receivers_mm"))
+    sos = _speed_of_sound(r, rig.get("speed_of_sound"))
+    robot = doc.get("robot") or {}
+    if not isinstance(robot, dict):
+        raise r.fail("robot", "expected an object")
+    name = robot.get("name")
+    if name is not None and not isinstance(name, str):
+        raise r.fail("robot.name", "expected a string")
+    kin = None
+    if robot.get("kinematics") is not None:
+        kin = parse_spec(robot["kinematics"], source, "robot.kinematics", base_dir)
+    elif name is not None and name.lower() in NAMED_MODELS:
+        kin = named_model(name.lower())
+    samples_doc = doc.get("samples")
+    if not isinstance(samples_doc, list):
+        raise r.fail("samples", "missing or not a list")
+    dof = _dof(kin)
+    samples = [_sample(r, s, i, len(receivers), kin is not None, dof) for i, s in enumerate(samples_doc)]
+    created = doc.get("created_utc", "")
+    return Capture(
+        receivers_m=receivers,
+        samples=samples,
+        speed_of_sound=sos,
+        robot_name=name,
+        kinematics=kin,
+        created_utc=created if isinstance(created, str) else "",
+        extra={k: v for k, v in doc.items() if k not in _TOP_KEYS},
+        rig_extra={k: v for k, v in rig.items() if k not in _RIG_KEYS},
+    )
+
+
+def _dof(kin: KinematicsSpec | None) -> int | None:
+    if kin is None:
+        return None
+    return build_model(kin).dof if kin.convention == "urdf" else len(kin.rows)
+
+
+def _receivers(r: _Reader, value) -> np.ndarray:
+    key = "rig.receivers_mm"
+    if not isinstance(value, list):
+        raise r.fail(key, "missing or not a list of [x, y, z] rows")
+    if len(value) < 3:
+        raise r.fail(key, f"needs at least 3 receivers, got {len(value)}")
+    rows = np.array([r.vector(row, f"{key}[{i}]", 3) for i, row in enumerate(value)]) * MM
+    spread = np.linalg.svd(rows - rows.mean(axis=0), compute_uv=False)
+    if spread[1] < 1e-3 * max(spread[0], 1e-9) or spread[1] < 1e-3:  # < 1 mm off the line
+        raise r.fail(key, "receivers are collinear: the tip position cannot be trilaterated")
+    return rows
+
+
+def _speed_of_sound(r: _Reader, value) -> SpeedOfSoundModel:
+    key = "rig.speed_of_sound"
+    if value is None:
+        return SpeedOfSoundModel()
+    if not isinstance(value, dict):
+        raise r.fail(key, "expected an object")
+    model = value.get("model", "linear")
+    if model not in SpeedOfSoundModel.MODELS:
+        raise r.fail(f"{key}.model", f"unknown model {model!r} (expected linear or cramer)")
+    if model == "linear":
+        c0 = r.number(value.get("c0_mps", 331.5), f"{key}.c0_mps")
+        k = r.number(value.get("k_mps_per_degc", 0.607), f"{key}.k_mps_per_degc")
+        if not 200 < c0 < 500:
+            raise r.fail(f"{key}.c0_mps", f"{c0} m/s is not a speed of sound in air")
+        return SpeedOfSoundModel("linear", c0, k)
+    p = r.number(value.get("pressure_pa", 101325.0), f"{key}.pressure_pa")
+    if not 50_000 < p < 120_000:
+        raise r.fail(f"{key}.pressure_pa", f"{p} Pa is outside 50–120 kPa")
+    co2 = r.number(value.get("co2_fraction", 0.0004), f"{key}.co2_fraction")
+    return SpeedOfSoundModel("cramer", pressure_pa=p, co2_fraction=co2)
+
+
+def _tof(r: _Reader, value, key: str, n_receivers: int) -> np.ndarray:
+    if not isinstance(value, list) or not value:
+        raise r.fail(key, "missing or empty: expected one time per receiver, or a list of bursts")
+    bursts = value if isinstance(value[0], list) else [value]
+    out = np.full((len(bursts), n_receivers), np.nan)
+    for b, row in enumerate(bursts):
+        bkey = f"{key}[{b}]" if bursts is value else key
+        if not isinstance(row, list):
+            raise r.fail(bkey, "expected a list of times (mixing bursts and single times)")
+        if len(row) != n_receivers:
+            raise r.fail(bkey, f"has {len(row)} times but the rig has {n_receivers} receivers")
+        for j, t in enumerate(row):
+            if t is None:
+                continue
+            tkey = f"{bkey}[{j}]"
+            t = r.number(t, tkey)
+            if t <= 0:
+                raise r.fail(tkey, f"time of flight must be positive, got {t} s")
+            if t > MAX_TOF_S:
+                raise r.fail(tkey, f"time of flight {t} s is absurd (over {MAX_TOF_S} s)")
+            out[b, j] = t
+    return out
+
+
+def _sample(r: _Reader, doc, i: int, n_receivers: int, has_kin: bool, dof: int | None) -> Sample:
+    key = f"samples[{i}]"
+    if not isinstance(doc, dict):
+        raise r.fail(key, "expected an object")
+    joints = None
+    for jkey, scale in (("joints_deg", np.pi / 180), ("joints_rad", 1.0)):
+        if doc.get(jkey) is not None:
+            joints = r.vector(doc[jkey], f"{key}.{jkey}") * scale
+            if dof is not None and len(joints) != dof:
+                raise r.fail(f"{key}.{jkey}", f"has {len(joints)} joints but the kinematics has {dof}")
+            break
+    flange = None
+    if doc.get("flange_pose") is not None:
+        flange = parse_pose_mm(doc["flange_pose"], r.source, f"{key}.flange_pose")
+    if flange is None and (joints is None or not has_kin):
+        why = "joints but the file has no robot.kinematics" if joints is not None else "no joints"
+        raise r.fail(key, f"has neither a flange_pose nor usable joints ({why})")
+    tof = _tof(r, doc.get("tof_s"), f"{key}.tof_s", n_receivers)
+    if "temperature_degc" not in doc:
+        raise r.fail(f"{key}.temperature_degc", "missing")
+    temp = r.number(doc["temperature_degc"], f"{key}.temperature_degc")
+    lo, hi = TEMPERATURE_RANGE_DEGC
+    if not lo <= temp <= hi:
+        raise r.fail(f"{key}.temperature_degc", f"{temp} °C is outside {lo:g}…{hi:g} °C")
+    hum = None
+    if doc.get("humidity_rh") is not None:
+        hum = r.number(doc["humidity_rh"], f"{key}.humidity_rh")
+        if not 0 <= hum <= 1:
+            raise r.fail(f"{key}.humidity_rh", f"{hum} is outside 0..1 (a fraction, not percent)")
+    t_unix = None
+    if doc.get("time_unix_s") is not None:
+        t_unix = r.number(doc["time_unix_s"], f"{key}.time_unix_s")
+    extra = {k: v for k, v in doc.items() if k not in _SAMPLE_KEYS}
+    return Sample(tof, temp, joints, flange, hum, t_unix, extra)
+
+
+# --------------------------------------------------------------------------------------------- writing
+
+
+def _clean(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)
+
+
+def sample_to_json(s: Sample) -> dict:
+    out: dict = {}
+    if s.joints_rad is not None:
+        out["joints_deg"] = np.degrees(s.joints_rad).tolist()
+    if s.flange_pose is not None:
+        out["flange_pose"] = s.flange_pose.to_mm_rotvec()
+    rows = [[_clean(t) for t in row] for row in s.tof_s]
+    out["tof_s"] = rows[0] if len(rows) == 1 else rows
+    out["temperature_degc"] = s.temperature_degc
+    if s.humidity_rh is not None:
+        out["humidity_rh"] = s.humidity_rh
+    if s.time_unix_s is not None:
+        out["time_unix_s"] = s.time_unix_s
+    out.update(s.extra)
+    return out
+
+
+def capture_to_json(c: Capture) -> dict:
+    robot: dict = {}
+    if c.robot_name is not None:
+        robot["name"] = c.robot_name
+    if c.kinematics is not None:
+        robot["kinematics"] = c.kinematics.to_json()
+    doc = {
+        "format": FORMAT,
+        "created_utc": c.created_utc,
+        "rig": {"receivers_mm": (c.receivers_m / MM).tolist(), "speed_of_sound": c.speed_of_sound.to_json(),
+                **c.rig_extra},
+        "robot": robot,
+        "samples": [sample_to_json(s) for s in c.samples],
+    }
+    doc.update(c.extra)
+    return doc
+
+
+def write_json_atomic(path: str | os.PathLike, doc) -> None:
+    """Write JSON so that the file is either the old or the new one, never half of either."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(doc, f, indent=1, allow_nan=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_capture(c: Capture, path: str | os.PathLike) -> None:
+    write_json_atomic(path, capture_to_json(c))
+
+
+class CaptureWriter:
+    """Keeps a capture file on disk valid after every appended sample."""
+
+    def __init__(self, capture: Capture, path: str | os.PathLike):
+        self.capture = capture
+        self.path = Path(path)
+        write_capture(capture, self.path)
+
+    def append(self, sample: Sample) -> None:
+        self.capture.samples.append(sample)
+        write_capture(self.capture, self.path)

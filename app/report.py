@@ -1,0 +1,69 @@
+"""Human-readable tables of a solve, for the terminal."""
+
+from __future__ import annotations
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from app.geometry import MM
+from app.quality import GateCheck
+from app.solvers.result import SolveResult
+
+
+def _fmt(v: float, unit: str) -> str:
+    if unit == "s":
+        return f"{v * 1e6:.3f} µs"
+    if unit == "mm":
+        return f"{v:.3f} mm"
+    return f"{v:.3g}"
+
+
+def solve_tables(result: SolveResult, checks: list[GateCheck] | None = None) -> list[Table]:
+    tcp = Table(title=f"TCP in the flange frame ({result.method})", title_justify="left")
+    tcp.add_column("axis")
+    tcp.add_column("tcp_mm", justify="right")
+    tcp.add_column("sigma_mm (1σ)", justify="right")
+    for k, axis in enumerate("xyz"):
+        sigma = "—" if result.sigma_m is None else f"{result.sigma_m[k] / MM:.3f}"
+        tcp.add_row(axis, f"{result.tcp_m[k] / MM:.3f}", sigma)
+
+    est = Table(title="Estimate", title_justify="left", show_header=False)
+    est.add_column("what")
+    est.add_column("value")
+    est.add_row("samples used", str(result.samples_used))
+    est.add_row("samples rejected", ", ".join(map(str, result.samples_rejected)) or "none")
+    if result.residual_rms_s is not None:
+        est.add_row("residual RMS", f"{result.residual_rms_s * 1e6:.3f} µs")
+    if result.rig_pose is not None:
+        rp = result.rig_pose.to_mm_rpy()
+        est.add_row("rig position", "[" + ", ".join(f"{v:.2f}" for v in rp["xyz_mm"]) + "] mm")
+        est.add_row("rig rotation (rpy)", "[" + ", ".join(f"{v:.3f}" for v in rp["rpy_deg"]) + "] °")
+    if result.speed_of_sound_mps is not None:
+        est.add_row("speed of sound", f"{result.speed_of_sound_mps:.2f} m/s")
+    if result.receiver_latency_s is not None:
+        est.add_row("receiver latency", ", ".join(f"{v * 1e6:.2f}" for v in result.receiver_latency_s) + " µs")
+    for group, why in result.held_fixed.items():
+        est.add_row(f"held fixed: {group}", why)
+    if result.outliers:
+        shown = ", ".join(
+            f"s{o.sample}/r{o.receiver}/b{o.burst} ({o.residual_s * 1e6:+.1f} µs)" for o in result.outliers[:12]
+        )
+        more = f" … and {len(result.outliers) - 12} more" if len(result.outliers) > 12 else ""
+        est.add_row(f"outliers excluded ({len(result.outliers)})", shown + more)
+    tables = [tcp, est]
+    if checks:
+        gates = Table(title="Quality gates", title_justify="left")
+        for col in ("gate", "value", "limit", "result"):
+            gates.add_column(col)
+        for c in checks:
+            value = "—" if c.value is None or not np.isfinite(c.value) else _fmt(c.value, c.unit)
+            gates.add_row(c.name, value, _fmt(c.limit, c.unit), "pass" if c.passed else "[bold red]FAIL[/]")
+        tables.append(gates)
+    return tables
+
+
+def print_solve(result: SolveResult, checks: list[GateCheck] | None = None, console: Console | None = None) -> None:
+    console = console or Console()
+    for t in solve_tables(result, checks):
+        console.print(t)
