@@ -1,0 +1,226 @@
+"""Cell configs in YAML, validated on load.
+
+Errors name the file, the key path and the problem (exit 2). The ``robot:`` and ``rig:`` sections are
+validated by the ``Settings`` model of the adapter their ``type:`` names, so each adapter owns its keys.
+Lengths are mm, angles degrees, times seconds, as the key names say; ``app`` converts to SI where it
+uses them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from app.errors import InputError
+from app.geometry import MM, Pose, pose_from_mm_rpy
+from app.kinematics import KinematicsSpec, named_model, parse_spec
+from app.quality import Gates
+from drivers.registry import rig_class, robot_class
+from drivers.settings import RigSettings, RobotSettings, Vec3
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "mock.yaml"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ToolSettings(_Section):
+    nominal_tcp_mm: Vec3  # start value; the operator's best guess or the last calibration
+    emitter_offset_mm: Vec3 = (0.0, 0.0, 0.0)  # TCP minus emitter, in flange axes
+
+
+class PlanSettings(_Section):
+    poses: int | Literal["auto"] = "auto"
+    min_poses: int = Field(default=8, ge=4)
+    max_poses: int = Field(default=30, ge=4, le=200)
+    target_sigma_mm: float = Field(default=0.1, gt=0)
+    max_tilt_deg: float = Field(default=30.0, gt=2, lt=80)
+    height_mm: float = Field(default=350.0, gt=0)  # tip above the plate at the locate pose
+    clearance_mm: float = Field(default=120.0, ge=0)  # lowest the tip (and flange) may come to the plate
+    holdout_poses: int = Field(default=2, ge=0, le=10)
+    candidates: int = Field(default=300, ge=20, le=5000)
+    replan_after: int = Field(default=6, ge=0)  # re-plan about a provisional TCP after this many samples
+    seed: int = 0
+
+
+class MotionSettings(_Section):
+    joint_speed_deg_s: float = Field(default=45.0, gt=0, le=180)
+    joint_accel_deg_s2: float = Field(default=90.0, gt=0, le=800)
+    settle_window_s: float = Field(default=0.25, gt=0, le=5)
+    settle_tolerance_deg: float = Field(default=0.005, gt=0, le=1)
+    settle_timeout_s: float = Field(default=5.0, gt=0, le=60)
+    max_retakes: int = Field(default=2, ge=0, le=10)
+    joint_change_tolerance_deg: float = Field(default=0.01, gt=0)  # during a capture
+
+
+class SafetySettings(_Section):
+    """Hard limits. Motion limits above may not exceed these; poses outside the envelope are refused."""
+
+    max_joint_speed_deg_s: float = Field(default=60.0, gt=0, le=180)
+    max_joint_accel_deg_s2: float = Field(default=150.0, gt=0, le=800)
+    envelope_min_mm: Vec3 = (-900.0, -900.0, -300.0)  # base-frame box the flange and tip stay within
+    envelope_max_mm: Vec3 = (900.0, 900.0, 1200.0)
+
+
+class GateSettings(_Section):
+    max_sigma_mm: float = Field(default=Gates.max_sigma_mm, gt=0)
+    max_residual_rms_s: float = Field(default=Gates.max_residual_rms_s, gt=0)
+    max_rejected_fraction: float = Field(default=Gates.max_rejected_fraction, ge=0, le=1)
+    max_holdout_error_mm: float = Field(default=Gates.max_holdout_error_mm, gt=0)
+
+    def gates(self) -> Gates:
+        return Gates(**self.model_dump())
+
+
+class StorageSettings(_Section):
+    capture_dir: str = "runs"  # relative to the working directory
+    history_db: str = "runs/history.sqlite"
+
+
+class RigPoseSettings(_Section):
+    xyz_mm: Vec3
+    rpy_deg: Vec3 = (0.0, 0.0, 0.0)  # extrinsic x-y-z
+
+    def pose(self) -> Pose:
+        return pose_from_mm_rpy(self.xyz_mm, self.rpy_deg)
+
+
+class Simulation(_Section):
+    """The truth of a simulated cell, exactly these keys."""
+
+    true_tcp_mm: Vec3
+    rig_pose: RigPoseSettings
+    temperature_degc: float = Field(ge=-40, le=85)
+    humidity_rh: float = Field(ge=0, le=1)
+    sensor_bias_degc: float = 0.0
+    latency_s: list[float]
+    tof_noise_s: float = Field(ge=0, le=1e-3)
+    cycle_skip_rate: float = Field(ge=0, le=0.5)
+    dropout_rate: float = Field(ge=0, le=0.5)
+    seed: int = 0
+
+    @field_validator("latency_s")
+    @classmethod
+    def _latency_range(cls, v):
+        if any(not (0 <= x < 1e-3) for x in v):
+            raise ValueError("each latency must be within 0 … 0.001 s")
+        return v
+
+
+class CellConfig(_Section):
+    name: str = "cell"
+    robot: RobotSettings
+    rig: RigSettings
+    tool: ToolSettings
+    plan: PlanSettings = PlanSettings()
+    motion: MotionSettings = MotionSettings()
+    safety: SafetySettings = SafetySettings()
+    gates: GateSettings = GateSettings()
+    storage: StorageSettings = StorageSettings()
+    simulation: Simulation | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.motion.joint_speed_deg_s > self.safety.max_joint_speed_deg_s:
+            raise ValueError("motion.joint_speed_deg_s exceeds safety.max_joint_speed_deg_s")
+        if self.motion.joint_accel_deg_s2 > self.safety.max_joint_accel_deg_s2:
+            raise ValueError("motion.joint_accel_deg_s2 exceeds safety.max_joint_accel_deg_s2")
+        if np.any(np.asarray(self.safety.envelope_min_mm) >= np.asarray(self.safety.envelope_max_mm)):
+            raise ValueError("safety.envelope_min_mm must be below envelope_max_mm on every axis")
+        if self.simulation is not None and len(self.simulation.latency_s) != len(self.rig.receivers_mm):
+            raise ValueError(
+                f"simulation.latency_s has {len(self.simulation.latency_s)} values but the rig has "
+                f"{len(self.rig.receivers_mm)} receivers"
+            )
+        return self
+
+    # --- SI views -----------------------------------------------------------------------------------
+    @property
+    def receivers_m(self) -> np.ndarray:
+        return np.asarray(self.rig.receivers_mm, float) * MM
+
+    @property
+    def nominal_tcp_m(self) -> np.ndarray:
+        return np.asarray(self.tool.nominal_tcp_mm, float) * MM
+
+
+@dataclass(frozen=True)
+class LoadedConfig:
+    config: CellConfig
+    source: str
+    sha256: str
+    kinematics: KinematicsSpec
+    robot_class: type
+    rig_class: type
+
+
+def _loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif not str(part).startswith(("function-", "tagged-union", "union")):
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def format_validation_error(source: str, exc: ValidationError, prefix: str = "") -> str:
+    err = exc.errors()[0]
+    key = ".".join(p for p in (prefix, _loc(err["loc"])) if p)
+    msg = err["msg"].removeprefix("Value error, ")
+    if err["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif err["type"] == "missing":
+        msg = "missing"
+    return f"{source}: {key or '(top level)'}: {msg}"
+
+
+def load_config(path: str | Path | None = None) -> LoadedConfig:
+    """Read, validate and resolve a cell config; the embedded mock cell when ``path`` is None."""
+    path = Path(path) if path is not None else DEFAULT_CONFIG
+    source = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{source}: no such file") from None
+    except OSError as exc:
+        raise InputError(f"{source}: cannot read: {exc.strerror}") from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1} column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or "invalid YAML"
+        raise InputError(f"{source}: not valid YAML: {problem}{at}") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"{source}: expected a mapping of sections (robot, rig, tool, ...)")
+    sections = {}
+    classes = {}
+    for name, lookup in (("robot", robot_class), ("rig", rig_class)):
+        section = doc.get(name)
+        if not isinstance(section, dict) or "type" not in section:
+            raise InputError(f"{source}: {name}.type: missing (name the {name} adapter)")
+        cls = lookup(str(section["type"]), source)
+        try:
+            sections[name] = cls.Settings.model_validate(section)
+        except ValidationError as exc:
+            raise InputError(format_validation_error(source, exc, name)) from None
+        classes[name] = cls
+    try:
+        config = CellConfig.model_validate({**doc, **sections})
+    except ValidationError as exc:
+        raise InputError(format_validation_error(source, exc)) from None
+    robot = config.robot
+    if robot.kinematics is not None:
+        kin = parse_spec(robot.kinematics, source, "robot.kinematics", path.parent)
+    else:
+        kin = named_model(robot.model, source, "robot.model")
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    return LoadedConfig(config, source, digest, kin, classes["robot"], classes["rig"])

@@ -1,0 +1,54 @@
+"""Config sections shared by every robot and every rig adapter (mm, degrees, seconds in the keys)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from drivers.base import AdapterSettings
+
+Vec3 = tuple[float, float, float]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class RobotSettings(AdapterSettings):
+    """Keys every robot section has; an adapter subclasses this with its own."""
+
+    model: str = "ur5e"  # built-in kinematics (app.kinematics.NAMED_MODELS) used for planning and FK
+    kinematics: dict | None = None  # a capture-format kinematics object, instead of ``model``
+    joint_limits_deg: tuple[list[float], list[float]] | None = None  # (lower, upper) per joint
+
+
+class TemperatureSensor(_Section):
+    source: Literal["rig", "fixed"] = "rig"
+    fixed_degc: float | None = Field(default=None, ge=-40, le=85)
+    accuracy_degc: float = Field(default=0.5, gt=0, le=10)
+
+
+class SpeedOfSoundSettings(_Section):
+    model: Literal["linear", "cramer"] = "linear"
+    c0_mps: float = Field(default=331.5, gt=200, lt=500)
+    k_mps_per_degc: float = 0.607
+    pressure_pa: float = Field(default=101_325.0, gt=50_000, lt=120_000)
+
+
+class RigSettings(AdapterSettings):
+    """Keys every rig section has: the geometry the planner and the capture file need."""
+
+    receivers_mm: list[Vec3] = Field(min_length=3)
+    bursts: int = Field(default=8, ge=1, le=64)
+    beam_half_angle_deg: float = Field(default=40.0, gt=0, lt=90)  # transmitter beam limit
+    range_mm: tuple[float, float] = (80.0, 900.0)  # receivers' usable range
+    temperature: TemperatureSensor = TemperatureSensor()
+    speed_of_sound: SpeedOfSoundSettings = SpeedOfSoundSettings()
+
+    @field_validator("range_mm")
+    @classmethod
+    def _range_ordered(cls, v):
+        if not 0 < v[0] < v[1]:
+            raise ValueError("must be [near, far] with 0 < near < far")
+        return v
