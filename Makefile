@@ -1,4 +1,4 @@
-# Quick start: `make run` calibrates (solves) on the embedded default; `make test` runs the whole suite.
+# Quick start: `make run` calibrates the embedded mock cell; `make test` runs the whole suite.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -20,7 +20,7 @@ $(STAMP_TEST): pyproject.toml | $(BIN)/python
 	touch $@ $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/tcpcal solve configs/examples/ur5e-12-poses.json
+	$(BIN)/tcpcal calibrate
 
 test: $(STAMP_TEST)
 	$(BIN)/ruff check app drivers tests scripts

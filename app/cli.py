@@ -51,6 +51,86 @@ def solve(capture_file: str, method: str, as_json: bool, max_sigma_mm: float, ma
         raise QualityError(f"{capture_file}: solved, but the result failed its quality checks: {failed}")
 
 
+def _config_option(f):
+    return click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+                        help="Cell config (YAML). Default: the embedded mock cell, configs/mock.yaml.")(f)
+
+
+@cli.command()
+@_config_option
+@click.option("--no-write", is_flag=True, help="Solve and gate, but do not write the TCP to the controller.")
+@click.option("--json", "json_file", type=click.Path(dir_okay=False), default=None,
+              help="Write the run's result, timing and gates as JSON to this file.")
+@click.option("--capture-dir", type=click.Path(file_okay=False), default=None,
+              help="Where to keep the capture file (default: storage.capture_dir of the config).")
+def calibrate(config_path: str | None, no_write: bool, json_file: str | None, capture_dir: str | None) -> None:
+    """Calibrate the TCP automatically: locate, plan, move, capture, solve, gate, write."""
+    from app.config import load_config
+    from app.progress import run_with_progress
+
+    loaded = load_config(config_path)
+    outcome = run_with_progress(loaded, write=not no_write, capture_dir=capture_dir)
+    if json_file:
+        from app.capture import write_json_atomic
+
+        write_json_atomic(json_file, outcome.to_json())
+    if outcome.exit_code:
+        click.echo(f"tcpcal: {outcome.message}", err=True)
+        if outcome.capture_file:
+            click.echo(f"tcpcal: capture saved: {outcome.capture_file}", err=True)
+        sys.exit(outcome.exit_code)
+
+
+@cli.command()
+@_config_option
+@click.option("--json", "as_json", is_flag=True, help="Print the plan as JSON.")
+def poses(config_path: str | None, as_json: bool) -> None:
+    """Preview the pose plan from where the arm is now, without moving anything."""
+    from app.config import load_config
+    from app.report import print_plan
+    from app.run import preview_plan
+
+    plan = preview_plan(load_config(config_path))
+    if as_json:
+        click.echo(json.dumps(plan, indent=2))
+    else:
+        print_plan(plan)
+
+
+@cli.command()
+@_config_option
+@click.option("--json", "as_json", is_flag=True, help="Print the history as JSON.")
+@click.option("--limit", type=int, default=None, help="Only the last N runs.")
+def history(config_path: str | None, as_json: bool, limit: int | None) -> None:
+    """List past runs with their TCP and the drift from the previous TCP."""
+    from app.config import load_config
+    from app.history import drift_rows, list_runs
+    from app.report import print_history
+
+    rows = drift_rows(list_runs(load_config(config_path).config.storage.history_db, limit))
+    if as_json:
+        click.echo(json.dumps(rows, indent=2))
+    else:
+        print_history(rows)
+
+
+@cli.group()
+def sim() -> None:
+    """Simulated controllers that speak the real protocols, for trying tcpcal without hardware."""
+
+
+@sim.command("ur")
+@click.option("--host", default="127.0.0.1", show_default=True, help="Loopback address to serve on (127.x.x.x).")
+@_config_option
+def sim_ur(host: str, config_path: str | None) -> None:
+    """A fake UR controller: dashboard (29999), script (30003) and RTDE (30004) on HOST."""
+    from drivers.ur_fake import serve
+
+    if not host.startswith("127."):
+        raise InputError(f"--host: the fake controller serves on loopback only (127.x.x.x), not {host}")
+    serve(host, config_path)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: one line on stderr and the documented exit code for every known failure."""
     try:

@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from app.errors import InputError
 from app.geometry import MM, Pose, pose_from_mm_rpy
-from app.kinematics import KinematicsSpec, named_model, parse_spec
+from app.kinematics import KinematicsSpec
 from app.quality import Gates
 from drivers.registry import rig_class, robot_class
 from drivers.settings import RigSettings, RobotSettings, Vec3
@@ -34,6 +34,14 @@ class _Section(BaseModel):
 class ToolSettings(_Section):
     nominal_tcp_mm: Vec3  # start value; the operator's best guess or the last calibration
     emitter_offset_mm: Vec3 = (0.0, 0.0, 0.0)  # TCP minus emitter, in flange axes
+    beam_axis: Vec3 = (0.0, 0.0, 1.0)  # the emitter's beam direction in flange axes (unit-free)
+
+    @field_validator("beam_axis")
+    @classmethod
+    def _nonzero(cls, v):
+        if np.linalg.norm(v) < 1e-9:
+            raise ValueError("must be a non-zero direction")
+        return v
 
 
 class PlanSettings(_Section):
@@ -217,10 +225,6 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
         config = CellConfig.model_validate({**doc, **sections})
     except ValidationError as exc:
         raise InputError(format_validation_error(source, exc)) from None
-    robot = config.robot
-    if robot.kinematics is not None:
-        kin = parse_spec(robot.kinematics, source, "robot.kinematics", path.parent)
-    else:
-        kin = named_model(robot.model, source, "robot.model")
+    kin = config.robot.kinematics_spec(source, path.parent)
     digest = hashlib.sha256(text.encode()).hexdigest()
     return LoadedConfig(config, source, digest, kin, classes["robot"], classes["rig"])

@@ -207,21 +207,44 @@ class ArmModel:
 
     def __post_init__(self) -> None:
         self.data = self.model.createData()
+        # A URDF "continuous" joint is an unbounded revolute in Pinocchio with two configuration values
+        # (cos, sin) and one velocity; controllers report one angle per joint, so angles map to
+        # configurations through the exponential map from the neutral configuration.
+        self._angles_are_config = self.model.nq == self.model.nv
+        self._neutral = pin.neutral(self.model)
 
     @property
     def dof(self) -> int:
-        return self.model.nq
+        """Joint angles a controller reports (one per revolute joint, continuous ones included)."""
+        return self.model.nv
+
+    def _limits(self, which: str) -> np.ndarray:
+        limits = np.asarray(getattr(self.model, which), float)
+        if self._angles_are_config:
+            return limits
+        out = np.empty(self.model.nv)
+        sign = -1.0 if which.startswith("lower") else 1.0
+        for joint in self.model.joints[1:]:
+            if joint.nq == joint.nv:
+                out[joint.idx_v:joint.idx_v + joint.nv] = limits[joint.idx_q:joint.idx_q + joint.nq]
+            else:  # unbounded revolute: one turn either way, as for a DH chain without limits
+                out[joint.idx_v:joint.idx_v + joint.nv] = sign * 2 * np.pi
+        return out
 
     @property
     def lower_limits_rad(self) -> np.ndarray:
-        return np.asarray(self.model.lowerPositionLimit, float)
+        return self._limits("lowerPositionLimit")
 
     @property
     def upper_limits_rad(self) -> np.ndarray:
-        return np.asarray(self.model.upperPositionLimit, float)
+        return self._limits("upperPositionLimit")
+
+    def _config(self, q_rad: np.ndarray) -> np.ndarray:
+        q = np.asarray(q_rad, float)
+        return q if self._angles_are_config else pin.integrate(self.model, self._neutral, q)
 
     def flange_se3(self, q_rad: np.ndarray) -> pin.SE3:
-        q = np.asarray(q_rad, float)
+        q = self._config(q_rad)
         pin.framesForwardKinematics(self.model, self.data, q)
         tip = self.data.oMf[self.flange_frame]
         if self.base_frame is not None:
@@ -239,7 +262,7 @@ class ArmModel:
 
     def flange_jacobian(self, q_rad: np.ndarray) -> np.ndarray:
         """6×nq Jacobian of the flange (linear; angular) in base axes, for inverse kinematics."""
-        q = np.asarray(q_rad, float)
+        q = self._config(q_rad)
         pin.computeJointJacobians(self.model, self.data, q)
         pin.updateFramePlacements(self.model, self.data)
         jac = pin.getFrameJacobian(self.model, self.data, self.flange_frame, pin.LOCAL_WORLD_ALIGNED)

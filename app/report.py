@@ -67,3 +67,33 @@ def print_solve(result: SolveResult, checks: list[GateCheck] | None = None, cons
     console = console or Console()
     for t in solve_tables(result, checks):
         console.print(t)
+
+
+def print_plan(plan: dict, console: Console | None = None) -> None:
+    console = console or Console()
+    t = Table(title="Planned poses (nothing moved)", title_justify="left")
+    for col in ("#", "purpose", "tilt_deg", "tip over the plate, mm", "joints_deg"):
+        t.add_column(col)
+    for i, p in enumerate(plan["poses"], 1):
+        t.add_row(str(i), p["purpose"], f"{p['tilt_deg']:.1f}", ", ".join(f"{v:.0f}" for v in p["tip_rig_mm"]),
+                  ", ".join(f"{v:.1f}" for v in p["joints_deg"]))
+    console.print(t)
+    sigma = ", ".join(f"{v:.3f}" for v in plan["predicted_sigma_mm"])
+    console.print(f"predicted σ (x, y, z): {sigma} mm; {plan['candidates_feasible']} of "
+                  f"{plan['candidates_considered']} candidates feasible; about {plan['estimated_cycle_s']:.0f} s of "
+                  "cell time")
+
+
+def print_history(rows: list[dict], console: Console | None = None) -> None:
+    console = console or Console()
+    t = Table(title="Runs", title_justify="left")
+    for col in ("id", "started (UTC)", "kind", "status", "tcp_mm", "drift_mm", "written"):
+        t.add_column(col)
+    for r in rows:
+        tcp = "—" if r["tcp_mm"] is None else ", ".join(f"{v:.3f}" for v in r["tcp_mm"])
+        drift = r["drift_from_previous_tcp_mm"]
+        if r["kind"] == "verify" and r["deviation_mm"] is not None:
+            drift = r["deviation_mm"]
+        t.add_row(str(r["id"]), r["started_utc"], r["kind"], r["status"], tcp,
+                  "—" if drift is None else f"{drift:.3f}", "yes" if r["written"] else "no")
+    console.print(t)

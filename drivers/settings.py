@@ -22,6 +22,22 @@ class RobotSettings(AdapterSettings):
     kinematics: dict | None = None  # a capture-format kinematics object, instead of ``model``
     joint_limits_deg: tuple[list[float], list[float]] | None = None  # (lower, upper) per joint
 
+    def kinematics_spec(self, source: str | None = None, base_dir=None):
+        """The arm's geometry: the ``kinematics`` object if given, else the built-in ``model``."""
+        from app.kinematics import named_model, parse_spec
+
+        if self.kinematics is not None:
+            return parse_spec(self.kinematics, source, "robot.kinematics", base_dir)
+        return named_model(self.model, source, "robot.model")
+
+    def joint_limits_rad(self):
+        import numpy as np
+
+        if self.joint_limits_deg is None:
+            return None
+        lo, hi = (np.radians(np.asarray(v, float)) for v in self.joint_limits_deg)
+        return lo, hi
+
 
 class TemperatureSensor(_Section):
     source: Literal["rig", "fixed"] = "rig"

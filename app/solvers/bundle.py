@@ -205,6 +205,25 @@ def _fit(x0, obs, mean, weight, free, loss="linear", sigma_t=1e-6):
     return x
 
 
+def _burst_residual_scale(x, obs, inlier, layout: _Layout, free_groups) -> np.ndarray:
+    """sqrt(1 − leverage) of each burst's residual, so residuals are compared as studentized values.
+
+    With little redundancy a fit absorbs much of each measurement's noise (a residual's variance is
+    σ²(1 − h)); an unscaled median-based threshold then flags ordinary measurements as outliers. A burst
+    in a cell of c inlier bursts has leverage h_cell / c; a burst outside the fit has none.
+    """
+    mean, weight = _means(obs.tof_s, inlier)
+    ok = weight > 0
+    jac = _weighted_jacobian(x, obs, weight)[:, layout.mask(free_groups)]
+    norms = np.linalg.norm(jac, axis=0)
+    q = np.linalg.qr(jac / np.where(norms > 0, norms, 1.0))[0]
+    h_cell = np.zeros(weight.shape)
+    h_cell[ok] = np.clip(np.sum(q**2, axis=1), 0.0, 1.0 - 1e-6)
+    count = np.where(ok, weight**2, 1.0)
+    h = np.where(inlier, (h_cell / count)[:, None, :], 0.0)
+    return np.sqrt(1.0 - np.clip(h, 0.0, 1.0 - 1e-6))
+
+
 def _means(tof: np.ndarray, inlier: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     count = inlier.sum(axis=1)
     total = np.where(inlier, tof, 0.0).sum(axis=1)
@@ -235,15 +254,19 @@ def solve(obs: Observations, options: BundleOptions | None = None) -> SolveResul
 
     inlier = valid
     rejected = np.zeros(n, bool)
+    min_inliers = int(layout.mask(()).sum()) + MIN_DOF  # below this no outlier can be told from noise
     for _ in range(opts.max_rounds):
         resid = obs.tof_s - predict(x, obs)[:, None, :]
-        abs_r = np.abs(np.where(valid, resid, np.nan))
+        abs_r = np.abs(np.where(valid, resid, np.nan)) / _burst_residual_scale(x, obs, inlier, layout,
+                                                                                 free_groups)
         scale = 1.4826 * np.nanmedian(abs_r[inlier & ~rejected[:, None, None]])
         threshold = max(opts.outlier_sigmas * scale, opts.outlier_floor_s)
         new_inlier = valid & (np.nan_to_num(abs_r, nan=np.inf) <= threshold)
         n_valid, n_in = valid.sum(axis=(1, 2)), new_inlier.sum(axis=(1, 2))
         new_rejected = (n_valid - n_in) * 2 > n_valid
         new_inlier &= ~new_rejected[:, None, None]
+        if int(np.count_nonzero(_means(obs.tof_s, new_inlier)[1])) < min_inliers:
+            new_inlier, new_rejected = valid, np.zeros(n, bool)  # too little redundancy to reject anything
         mean, weight = _means(obs.tof_s, new_inlier)
         keep = weight.sum(axis=1) > 0
         check_pose_set(obs.flange_rotations[keep])

@@ -1,0 +1,84 @@
+"""The mock ultrasonic rig: echoes computed from the flange pose the robot adapter reports.
+
+It pairs with any robot adapter: with the mock arm for the mock cell, or with a real or fake UR for a
+rehearsal. The truth (TCP, rig pose, air, sensor errors) is the config's ``simulation:`` section; the
+physics is ``app.simulate``, shared with the tests and benchmarks. A receiver outside the emitter's
+beam or the receivers' range hears nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from app.errors import InputError
+from app.geometry import MM
+from app.kinematics import build_model
+from app.simulate import Truth, simulate_tof
+from drivers.base import AdapterContext, RigAdapter, RigCapture
+from drivers.settings import RigSettings
+
+
+class MockRigSettings(RigSettings):
+    burst_period_s: float = Field(default=0.02, gt=0, le=1)  # ring-down between bursts
+
+
+class MockRig(RigAdapter):
+    Settings = MockRigSettings
+
+    def __init__(self, settings: MockRigSettings, context: AdapterContext):
+        sim = context.simulation
+        if sim is None:
+            raise InputError("rig.type: the mock rig needs a simulation: section with the truth")
+        if context.robot is None:
+            raise InputError("rig.type: the mock rig needs a robot adapter to follow")
+        self.settings = settings
+        self.robot = context.robot
+        config = context.extras.get("config")
+        emitter_offset = np.asarray(config.tool.emitter_offset_mm, float) * MM if config else np.zeros(3)
+        self.beam_axis = np.asarray(config.tool.beam_axis, float) if config else np.array([0.0, 0.0, 1.0])
+        self.beam_axis = self.beam_axis / np.linalg.norm(self.beam_axis)
+        self.receivers_m = np.asarray(settings.receivers_mm, float) * MM
+        self.truth = Truth(
+            tcp_m=np.asarray(sim.true_tcp_mm, float) * MM - emitter_offset,  # the emitter, not the TCP
+            rig=sim.rig_pose.pose(),
+            temperature_degc=sim.temperature_degc,
+            humidity_rh=sim.humidity_rh,
+            sensor_bias_degc=sim.sensor_bias_degc,
+            latency_s=np.asarray(sim.latency_s, float),
+            tof_noise_s=sim.tof_noise_s,
+            cycle_skip_rate=sim.cycle_skip_rate,
+            dropout_rate=sim.dropout_rate,
+        )
+        self.rng = np.random.default_rng(sim.seed)
+        kin = context.extras.get("kinematics")
+        self.arm = build_model(kin) if kin is not None else None
+
+    def connect(self) -> None:
+        pass
+
+    def _audible(self, rotation: np.ndarray, tip: np.ndarray) -> np.ndarray:
+        rig = self.truth.rig
+        receivers_base = rig.apply(self.receivers_m)
+        to_rx = receivers_base - tip
+        dist = np.linalg.norm(to_rx, axis=1)
+        cos = (to_rx @ (rotation @ self.beam_axis)) / dist
+        lo, hi = (v * MM for v in self.settings.range_mm)
+        return (cos >= np.cos(np.radians(self.settings.beam_half_angle_deg))) & (dist >= lo) & (dist <= hi)
+
+    def capture(self, bursts: int) -> RigCapture:
+        clock = self.robot.clock
+        t0 = clock.now()
+        reading = self.robot.read_joints()
+        pose = reading.flange if reading.flange is not None else self.arm.flange_pose(reading.q_rad)
+        sim = simulate_tof(pose.rotation[None], pose.translation_m[None], self.receivers_m, self.truth, bursts,
+                           self.rng)
+        tof = sim.tof_s[0]
+        tip = pose.rotation @ self.truth.tcp_m + pose.translation_m
+        tof[:, ~self._audible(pose.rotation, tip)] = np.nan
+        clock.sleep(bursts * self.settings.burst_period_s)
+        return RigCapture(tof, float(sim.reported_temperature_degc[0]), self.truth.humidity_rh, t0,
+                          clock.now() - t0)
+
+    def close(self) -> None:
+        pass
