@@ -1,0 +1,54 @@
+"""Shared fixtures: cell configs derived from the embedded mock cell, and a CLI runner."""
+
+from __future__ import annotations
+
+import copy
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+MOCK_CONFIG = ROOT / "configs" / "mock.yaml"
+
+
+def _merge(base: dict, overrides: dict) -> dict:
+    out = copy.deepcopy(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        elif value is None:
+            out.pop(key, None)
+        else:
+            out[key] = value
+    return out
+
+
+@pytest.fixture
+def make_config(tmp_path):
+    """Write the mock cell config with overrides (nested dicts merge; None deletes) into tmp_path."""
+
+    def make(overrides: dict | None = None, name: str = "cell.yaml") -> Path:
+        doc = yaml.safe_load(MOCK_CONFIG.read_text())
+        doc["storage"] = {"capture_dir": str(tmp_path / "runs"), "history_db": str(tmp_path / "history.sqlite")}
+        doc = _merge(doc, overrides or {})
+        path = tmp_path / name
+        path.write_text(yaml.safe_dump(doc, sort_keys=False))
+        return path
+
+    return make
+
+
+def run_cli(*args: str, timeout: float = 60, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    """Run ``tcpcal`` in a subprocess, as a user would."""
+    env = {k: v for k, v in os.environ.items() if k != "TCPCAL_DEBUG"}
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd or ROOT, env=env)
+
+
+@pytest.fixture
+def cli():
+    return run_cli

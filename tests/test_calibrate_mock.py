@@ -1,0 +1,167 @@
+"""End-to-end calibration on the mock cell: truth recovered, gates, faults, crash safety, history."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from app.capture import read_capture
+from app.config import load_config
+from app.history import list_runs
+from app.run import RunControl, calibrate
+from tests.conftest import ROOT
+
+
+def _truth_mm(path) -> np.ndarray:
+    return np.asarray(load_config(path).config.simulation.true_tcp_mm, float)
+
+
+@pytest.mark.parametrize("seed", [7, 21])
+def test_recovers_true_tcp_within_3_sigma_and_0_3_mm(make_config, seed):
+    path = make_config({"simulation": {"seed": seed}, "plan": {"seed": seed}})
+    out = calibrate(load_config(path))
+    assert out.exit_code == 0, out.message
+    tcp = out.result.tcp_m * 1e3
+    sigma = out.result.sigma_m * 1e3
+    err = np.abs(tcp - _truth_mm(path))
+    assert np.all(err <= 3 * sigma), (err, sigma)
+    assert np.all(err <= 0.3), err
+    assert out.written
+    # the mock controller now holds the new TCP; the capture file solves to the same emitter position
+    cap = read_capture(out.capture_file)
+    assert len(cap.samples) == out.result.samples_used + len(out.holdout_errors_mm)
+    assert {s.extra["purpose"] for s in cap.samples} == {"locate", "fit", "holdout"}
+
+
+def test_emitter_offset_is_added_to_the_acoustic_centre(make_config):
+    path = make_config({"tool": {"emitter_offset_mm": [0, 0, 12.0]}, "simulation": {"seed": 3}})
+    out = calibrate(load_config(path))
+    assert out.exit_code == 0, out.message
+    assert np.all(np.abs(out.result.tcp_m * 1e3 - _truth_mm(path)) <= 0.3)
+
+
+def test_cli_json_has_result_timing_and_write_state(make_config, cli, tmp_path):
+    path = make_config()
+    out_json = tmp_path / "out.json"
+    proc = cli("calibrate", "--config", str(path), "--json", str(out_json), "--no-write")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(out_json.read_text())
+    assert set(doc) >= {"result", "timing", "capture_file", "written", "previous_tcp_mm"}
+    assert set(doc["timing"]) == {"motion_s", "settle_s", "capture_s", "compute_s", "total_s"}
+    assert doc["written"] is False
+    assert doc["previous_tcp_mm"] == [0.0, 0.0, 180.0]
+    assert doc["result"]["method"] == "bundle" and len(doc["result"]["sigma_mm"]) == 3
+    t = doc["timing"]
+    assert t["total_s"] == pytest.approx(t["motion_s"] + t["settle_s"] + t["capture_s"] + t["compute_s"])
+    assert t["motion_s"] > 5  # cell time of a real arm, not the milliseconds the mock took
+    assert "TCP" in proc.stdout
+
+
+def test_gates_block_the_write_on_bad_data(make_config):
+    path = make_config({"simulation": {"tof_noise_s": 4e-5, "seed": 5}, "gates": {"max_sigma_mm": 0.2}})
+    out = calibrate(load_config(path))
+    assert out.exit_code == 4
+    assert not out.written
+    assert any(not c.passed for c in out.checks)
+    runs = list_runs(load_config(path).config.storage.history_db)
+    assert runs[-1].status == "gates_failed" and not runs[-1].written
+
+
+def test_device_fault_stops_saves_and_exits_5(make_config, cli):
+    path = make_config({"robot": {"fault_at_move": 9}})
+    proc = cli("calibrate", "--config", str(path))
+    assert proc.returncode == 5
+    assert "protective stop" in proc.stderr and "Traceback" not in proc.stderr
+    runs = list_runs(load_config(path).config.storage.history_db)
+    assert runs[-1].status == "fault"
+    cap = read_capture(runs[-1].capture_file)
+    assert len(cap.samples) >= 5  # locate samples and the fit poses before the fault
+
+
+def test_abort_from_the_screen_stops_like_ctrl_c(make_config):
+    control = RunControl()
+    seen = []
+
+    def on_progress(p):
+        seen.append(p.step)
+        if p.step == "capture" and p.pose == 3:
+            control.cancel.set()
+
+    out = calibrate(load_config(make_config()), on_progress=on_progress, control=control)
+    assert out.exit_code == 130 and out.status == "interrupted"
+    assert not out.written
+    assert len(read_capture(out.capture_file).samples) >= 4
+
+
+def _wait_for_samples(path_glob, n: int, proc, timeout: float = 30.0):
+    """Wait until a capture file with ``n`` samples exists (the run hangs on its next move)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        for f in path_glob():
+            try:
+                if len(json.loads(f.read_text())["samples"]) >= n:
+                    return f
+            except (ValueError, KeyError):
+                pass  # never happens with atomic writes; tolerated so the assertion below says why
+        time.sleep(0.05)
+    raise AssertionError("the run never reached the hanging move")
+
+
+@pytest.mark.parametrize("how", ["kill", "interrupt"])
+def test_crash_or_ctrl_c_leaves_a_valid_capture_that_solves(make_config, tmp_path, cli, how):
+    path = make_config({"robot": {"hang_at_move": 13}})
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "calibrate", "--config", str(path)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        capture = _wait_for_samples(lambda: sorted((tmp_path / "runs").glob("capture-*.json")), 11, proc)
+        proc.send_signal(signal.SIGKILL if how == "kill" else signal.SIGINT)
+        proc.wait(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if how == "interrupt":
+        assert proc.returncode == 130
+        assert list_runs(load_config(path).config.storage.history_db)[-1].status == "interrupted"
+    else:
+        assert proc.returncode == -signal.SIGKILL
+    assert not list(capture.parent.glob(".*"))  # no half-written temporary file left behind
+    solved = cli("solve", str(capture), "--json")
+    assert solved.returncode in (0, 4), solved.stderr
+    tcp = np.asarray(json.loads(solved.stdout)["tcp_mm"])
+    assert np.all(np.abs(tcp - _truth_mm(path)) < 1.0)
+
+
+def test_history_lists_runs_with_drift(make_config, cli):
+    path = make_config({"simulation": {"seed": 11}})
+    assert calibrate(load_config(path)).exit_code == 0
+    bumped = make_config({"simulation": {"seed": 12, "true_tcp_mm": [1.5, -2.0, 183.0]}})
+    assert calibrate(load_config(bumped)).exit_code == 0
+    proc = cli("history", "--config", str(bumped), "--json")
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)
+    assert [r["kind"] for r in rows] == ["calibrate", "calibrate"]
+    assert rows[1]["drift_from_last_run_mm"] == pytest.approx(1.0, abs=0.3)
+    assert rows[0]["previous_tcp_mm"] == [0.0, 0.0, 180.0]
+    assert cli("history", "--config", str(bumped)).returncode == 0
+
+
+def test_poses_preview_moves_nothing_and_plans_safely(make_config, cli):
+    path = make_config()
+    proc = cli("poses", "--config", str(path), "--json")
+    assert proc.returncode == 0, proc.stderr
+    plan = json.loads(proc.stdout)
+    cfg = load_config(path).config
+    assert np.allclose(plan["start_joints_deg"], cfg.robot.start_joints_deg)
+    fit = [p for p in plan["poses"] if p["purpose"] == "fit"]
+    assert cfg.plan.min_poses <= len(fit) <= cfg.plan.max_poses
+    assert sum(p["purpose"] == "holdout" for p in plan["poses"]) == cfg.plan.holdout_poses
+    assert max(p["tilt_deg"] for p in plan["poses"]) <= cfg.plan.max_tilt_deg + 1e-6
+    assert max(plan["predicted_sigma_mm"]) <= cfg.plan.target_sigma_mm or len(fit) == cfg.plan.max_poses
+    assert not list((path.parent / "runs").glob("*"))  # no capture: nothing ran

@@ -1,0 +1,96 @@
+"""Pose planning and motion bounds, on the mock cell's UR5e model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.config import load_config
+from app.geometry import MM, Pose
+from app.kinematics import build_model
+from app.planner import (PlanContext, audible, locate_poses, plan_poses, predicted_tcp_sigma, rig_from_locate,
+                         select)
+from app.safety import SafetyLimits, path_violation, pose_violation
+from app.solvers.pose_set import rotation_spread
+
+
+@pytest.fixture(scope="module")
+def cell():
+    loaded = load_config(None)
+    cfg = loaded.config
+    arm = build_model(loaded.kinematics, joint_limits_rad=cfg.robot.joint_limits_rad())
+    rig = cfg.simulation.rig_pose.pose()
+    ctx = PlanContext(arm=arm, q_start=np.radians(cfg.robot.start_joints_deg), receivers_m=cfg.receivers_m, rig=rig,
+                      emitter_m=cfg.nominal_tcp_m, beam_axis=np.array([0.0, 0.0, 1.0]),
+                      beam_half_angle_rad=np.radians(cfg.rig.beam_half_angle_deg),
+                      range_m=(cfg.rig.range_mm[0] * MM, cfg.rig.range_mm[1] * MM),
+                      limits=SafetyLimits.from_config(cfg), bursts=cfg.rig.bursts)
+    return cfg, ctx
+
+
+def test_plan_rotates_about_two_axes_within_every_bound(cell):
+    cfg, ctx = cell
+    plan = plan_poses(ctx, cfg.plan)
+    fit = [p for p in plan.poses if p.purpose == "fit"]
+    assert cfg.plan.min_poses <= len(fit) <= cfg.plan.max_poses
+    rots = np.array([ctx.arm.flange_pose(p.q_rad).rotation for p in fit])
+    spread, _ = rotation_spread(rots)
+    assert spread[2] > np.radians(5)  # a second, non-parallel rotation axis, not a thin one
+    q_prev = ctx.q_start
+    for p in plan.poses:
+        assert pose_violation(ctx.arm, p.q_rad, ctx.limits, ctx.emitter_m, ctx.rig) is None
+        assert path_violation(ctx.arm, q_prev, p.q_rad, ctx.limits, ctx.emitter_m, ctx.rig) is None
+        flange = ctx.arm.flange_pose(p.q_rad)
+        tip_rig = ctx.rig.inverse().apply(flange.rotation @ ctx.emitter_m + flange.translation_m)
+        assert np.allclose(tip_rig, p.tip_rig_m, atol=1e-5)  # IK put the tip where it was planned
+        assert audible(ctx, tip_rig, ctx.rig.rotation.T @ flange.rotation)
+        assert p.tilt_rad <= np.radians(cfg.plan.max_tilt_deg) + 1e-9
+        q_prev = p.q_rad
+    assert np.max(plan.predicted_sigma_m) <= cfg.plan.target_sigma_mm * MM
+
+
+def test_greedy_pick_beats_random_picks_of_the_same_size(cell):
+    cfg, ctx = cell
+    from app.planner import candidates
+
+    pool = candidates(ctx, np.radians(cfg.plan.max_tilt_deg), cfg.plan.height_mm * MM, 200,
+                      np.random.default_rng(1))
+    chosen, sigma = select(ctx, pool, [], 10, 10, None)
+    rng = np.random.default_rng(2)
+    random_sigmas = [np.linalg.norm(predicted_tcp_sigma(ctx, [pool[i] for i in rng.choice(len(pool), 10, False)]))
+                     for _ in range(20)]
+    assert np.linalg.norm(sigma) < np.min(random_sigmas)
+
+
+def test_locate_translations_recover_the_rig_pose(cell):
+    _, ctx = cell
+    poses = locate_poses(ctx)
+    assert len(poses) == 3
+    start = ctx.arm.flange_pose(ctx.q_start)
+    flanges = [start] + [ctx.arm.flange_pose(p.q_rad) for p in poses]
+    for f in flanges[1:]:
+        assert np.allclose(f.rotation, start.rotation, atol=1e-6)  # pure translations
+    true_tcp = ctx.emitter_m + np.array([0.002, -0.003, 0.004])  # the nominal TCP is 5 mm off
+    tips_rig = np.array([ctx.rig.inverse().apply(f.rotation @ true_tcp + f.translation_m) for f in flanges])
+    est = rig_from_locate(np.array([f.translation_m for f in flanges]), tips_rig, start, ctx.emitter_m)
+    assert np.allclose(est.rotation, ctx.rig.rotation, atol=1e-9)  # rotation exact whatever the TCP
+    assert np.linalg.norm(est.translation_m - ctx.rig.translation_m) < 0.006
+
+
+def test_safety_refuses_targets_and_paths_outside_the_envelope(cell):
+    _, ctx = cell
+    limits = ctx.limits
+    q = ctx.q_start.copy()
+    assert pose_violation(ctx.arm, q, limits, ctx.emitter_m, ctx.rig) is None
+    high = SafetyLimits(limits.envelope_min_m, np.array([0.0, 0.5, 0.3]), limits.speed_rad_s, limits.accel_rad_s2,
+                        limits.clearance_m)
+    assert "safety envelope" in pose_violation(ctx.arm, q, high, ctx.emitter_m, None)
+    low_rig = Pose(ctx.rig.rotation, ctx.rig.translation_m + np.array([0, 0, 0.30]))
+    assert "clearance" in pose_violation(ctx.arm, q, limits, ctx.emitter_m, low_rig)
+    beyond = q.copy()
+    beyond[2] = np.radians(200)
+    assert "joint limits" in pose_violation(ctx.arm, beyond, limits, ctx.emitter_m, None)
+    swing = q.copy()
+    swing[1] -= np.radians(120)  # a shoulder swing that ends up high, passing outside the box on the way
+    why = path_violation(ctx.arm, q, swing, limits, ctx.emitter_m, None)
+    assert why is not None and why.startswith("on the way")
