@@ -23,6 +23,7 @@ run: $(STAMP)
 	$(BIN)/tcpcal calibrate
 
 test: $(STAMP_TEST)
+	scripts/ensure-chromium.sh
 	$(BIN)/ruff check app drivers tests scripts
 	$(BIN)/python -m pytest -n 2 -q
 

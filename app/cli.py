@@ -66,10 +66,12 @@ def _config_option(f):
 def calibrate(config_path: str | None, no_write: bool, json_file: str | None, capture_dir: str | None) -> None:
     """Calibrate the TCP automatically: locate, plan, move, capture, solve, gate, write."""
     from app.config import load_config
+    from app.lock import cell_lock
     from app.progress import run_with_progress
 
     loaded = load_config(config_path)
-    outcome = run_with_progress(loaded, write=not no_write, capture_dir=capture_dir)
+    with cell_lock(loaded.config.storage.lock_path):
+        outcome = run_with_progress(loaded, write=not no_write, capture_dir=capture_dir)
     if json_file:
         from app.capture import write_json_atomic
 
@@ -112,6 +114,67 @@ def history(config_path: str | None, as_json: bool, limit: int | None) -> None:
         click.echo(json.dumps(rows, indent=2))
     else:
         print_history(rows)
+
+
+@cli.command("verify")
+@_config_option
+@click.option("--tolerance-mm", type=float, default=None, help="Allowed TCP change (default: verify.tolerance_mm).")
+@click.option("--recalibrate", is_flag=True, help="Run a full calibration (and write) when beyond the tolerance.")
+@click.option("--json", "json_file", type=click.Path(dir_okay=False), default=None, help="Write the outcome as JSON.")
+def verify_cmd(config_path: str | None, tolerance_mm: float | None, recalibrate: bool, json_file: str | None) -> None:
+    """Quick drift check with a few poses: exit 0 within tolerance, 4 beyond it."""
+    from app.config import load_config
+    from app.lock import cell_lock
+    from app.progress import print_outcome, run_with_progress
+    from app.run import verify
+
+    loaded = load_config(config_path)
+    with cell_lock(loaded.config.storage.lock_path):
+        outcome = verify(loaded, tolerance_mm=tolerance_mm)
+        from rich.console import Console
+
+        print_outcome(outcome, Console())
+        click.echo(f"deviation_mm: {outcome.deviation_mm:.3f}" if outcome.deviation_mm is not None else
+                   "deviation_mm: unknown")
+        final = outcome
+        if recalibrate and outcome.status in ("drifted", "gates_failed"):
+            click.echo("tcpcal: beyond tolerance, recalibrating", err=True)
+            final = run_with_progress(loaded, write=True)
+    if json_file:
+        from app.capture import write_json_atomic
+
+        write_json_atomic(json_file, {"verify": outcome.to_json(),
+                                      "recalibrate": final.to_json() if final is not outcome else None})
+    if final.exit_code:
+        click.echo(f"tcpcal: {final.message}", err=True)
+        sys.exit(final.exit_code)
+    if final is not outcome:
+        click.echo("tcpcal: recalibrated and written", err=True)
+
+
+@cli.command()
+@_config_option
+@click.option("--host", default="127.0.0.1", show_default=True, help="Address to bind; loopback unless --token.")
+@click.option("--port", type=int, default=8080, show_default=True)
+@click.option("--token", envvar="TCPCAL_TOKEN", default=None, help="Required to bind to a non-loopback address.")
+def serve(config_path: str | None, host: str, port: int, token: str | None) -> None:
+    """The cell screen: a local web page with one Calibrate button."""
+    from app.config import load_config
+    from app.hmi.button import start_button_listener
+    from app.hmi.server import check_bind, serve_forever
+    from app.hmi.service import CellService
+
+    check_bind(host, token)
+    loaded = load_config(config_path)
+    service = CellService(loaded)
+    listener = start_button_listener(loaded.config.button, service) if loaded.config.button else None
+    click.echo(f"tcpcal: cell screen on http://{host}:{port}/", err=True)
+    try:
+        serve_forever(service, host, port, token)
+    finally:
+        service.abort()
+        if listener is not None:
+            listener.close()
 
 
 @cli.group()

@@ -90,6 +90,26 @@ class GateSettings(_Section):
 class StorageSettings(_Section):
     capture_dir: str = "runs"  # relative to the working directory
     history_db: str = "runs/history.sqlite"
+    lock_file: str | None = None  # one run at a time per cell, across processes; default capture_dir/tcpcal.lock
+
+    @property
+    def lock_path(self) -> str:
+        return self.lock_file or str(Path(self.capture_dir) / "tcpcal.lock")
+
+
+class VerifySettings(_Section):
+    poses: int = Field(default=6, ge=3, le=30)
+    tolerance_mm: float = Field(default=0.5, gt=0)
+
+
+class ButtonSettings(_Section):
+    """A physical start button: a CAN frame with this id on this bus starts a run from ``tcpcal serve``."""
+
+    type: Literal["can"] = "can"
+    interface: str = "socketcan"
+    channel: str = "can0"
+    can_id: int = Field(default=0x7E0, ge=0, le=0x1FFFFFFF)
+    bitrate: int | None = None
 
 
 class RigPoseSettings(_Section):
@@ -132,6 +152,8 @@ class CellConfig(_Section):
     safety: SafetySettings = SafetySettings()
     gates: GateSettings = GateSettings()
     storage: StorageSettings = StorageSettings()
+    verify: VerifySettings = VerifySettings()
+    button: ButtonSettings | None = None
     simulation: Simulation | None = None
 
     @model_validator(mode="after")

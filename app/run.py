@@ -73,6 +73,13 @@ class RunControl:
 
     cancel: threading.Event = field(default_factory=threading.Event)
     confirm_write: Callable[[RunOutcome], bool] | None = None
+    stop_callbacks: list[Callable[[], None]] = field(default_factory=list)
+
+    def abort(self) -> None:
+        """Stop the robot now (from any thread), and end the run at its next step."""
+        self.cancel.set()
+        for stop in list(self.stop_callbacks):
+            stop()
 
 
 @dataclass
@@ -90,6 +97,8 @@ class RunOutcome:
     history_id: int | None = None
     poses_planned: int = 0
     predicted_sigma_m: np.ndarray | None = None
+    kind: str = "calibrate"
+    deviation_mm: float | None = None  # verify: |measured TCP − the controller's TCP|
 
     def to_json(self) -> dict:
         out: dict = {
@@ -103,7 +112,10 @@ class RunOutcome:
             "message": self.message,
             "gates": [c.to_json() for c in self.checks],
             "holdout_error_mm": self.holdout_errors_mm,
+            "kind": self.kind,
         }
+        if self.kind == "verify":
+            out["deviation_mm"] = self.deviation_mm
         if self.result is not None:
             out["held_fixed"] = self.result.held_fixed
             out["outliers"] = [o.__dict__ for o in self.result.outliers]
@@ -320,17 +332,36 @@ def calibrate(loaded: LoadedConfig, *, write: bool = True, method: str = "bundle
               on_progress: Callable[[Progress], None] | None = None, control: RunControl | None = None,
               capture_dir: str | None = None) -> RunOutcome:
     """Run one calibration; never raises for device, input or quality problems: see ``exit_code``."""
+    return _execute(loaded, "calibrate", write, method, on_progress, control, capture_dir, None)
+
+
+def verify(loaded: LoadedConfig, *, tolerance_mm: float | None = None,
+           on_progress: Callable[[Progress], None] | None = None, control: RunControl | None = None,
+           capture_dir: str | None = None) -> RunOutcome:
+    """A quick drift check: a few poses planned about the controller's current TCP, solved, compared.
+
+    Exit 0 when the measured TCP is within the tolerance of the current one, 4 beyond it (or when the
+    few poses cannot tell, i.e. a quality gate failed). Nothing is written.
+    """
+    tol = tolerance_mm if tolerance_mm is not None else loaded.config.verify.tolerance_mm
+    return _execute(loaded, "verify", False, "bundle", on_progress, control, capture_dir, tol)
+
+
+def _execute(loaded, kind, write, method, on_progress, control, capture_dir, tolerance_mm) -> RunOutcome:
     control = control or RunControl()
     started = utc_now()
-    outcome = RunOutcome(exit_code=0, status="ok", message="")
+    outcome = RunOutcome(exit_code=0, status="ok", message="", kind=kind)
     s: _Session | None = None
     try:
         s = _Session(loaded, on_progress, control, capture_dir)
         outcome.timing = s.timing
         s.progress("connect", 0, 0, "connecting")
         s.connect()
+        control.stop_callbacks.append(s.stop_robot)
         s.q_start = s.robot.read_joints().q_rad
         outcome.previous_tcp_m = np.asarray(s.robot.read_tcp().translation_m, float)
+        if kind == "verify":
+            s.emitter_m = outcome.previous_tcp_m - s.offset_m
         s.writer = CaptureWriter(
             Capture(loaded.config.receivers_m, [], _sos(loaded), loaded.config.robot.model, loaded.kinematics,
                     extra={"tool": {"emitter_offset_mm": list(loaded.config.tool.emitter_offset_mm)},
@@ -338,8 +369,8 @@ def calibrate(loaded: LoadedConfig, *, write: bool = True, method: str = "bundle
             s.capture_path,
         )
         outcome.capture_file = str(s.capture_path)
-        _run_poses(s, outcome, method)
-        if outcome.exit_code == 0:
+        _run_poses(s, outcome, method, verify_tolerance_mm=tolerance_mm)
+        if outcome.exit_code == 0 and kind == "calibrate":
             _write_back(s, outcome, write)
         _return_to_start(s)
     except (KeyboardInterrupt, Cancelled):
@@ -392,21 +423,27 @@ def _sos(loaded: LoadedConfig):
     return SpeedOfSoundModel("cramer", pressure_pa=sos.pressure_pa)
 
 
-def _run_poses(s: _Session, outcome: RunOutcome, method: str) -> None:
+def _run_poses(s: _Session, outcome: RunOutcome, method: str, verify_tolerance_mm: float | None = None) -> None:
     cfg = s.cfg
+    plan_settings = cfg.plan
+    if verify_tolerance_mm is not None:
+        n = cfg.verify.poses
+        plan_settings = cfg.plan.model_copy(update={"poses": n, "min_poses": min(n, cfg.plan.min_poses),
+                                                     "holdout_poses": 0, "replan_after": 0})
     rig = _locate(s)
     if not s.move(s.q_start, s.emitter_m, None):
         raise DeviceFault("robot: cannot return to the start pose within the safety bounds")
     t0 = time.perf_counter()
     ctx = _plan_context(s, s.q_start, rig, s.emitter_m)
-    plan = plan_poses(ctx, cfg.plan)
+    plan = plan_poses(ctx, plan_settings)
     s.timing.compute_s += time.perf_counter() - t0
     outcome.poses_planned = len(plan.poses)
     outcome.predicted_sigma_m = plan.predicted_sigma_m
     n_fit = sum(p.purpose == "fit" for p in plan.poses)
-    if n_fit < cfg.plan.min_poses:
+    if n_fit < plan_settings.min_poses:
         raise DegenerateError(
-            f"plan: only {n_fit} safe, reachable poses with every receiver in the beam (need {cfg.plan.min_poses}); "
+            f"plan: only {n_fit} safe, reachable poses with every receiver in the beam "
+            f"(need {plan_settings.min_poses}); "
             "start with the tip nearer the plate centre at the planned height, or lower plan.max_tilt_deg"
         )
     poses: list[PlannedPose] = list(plan.poses)
@@ -427,7 +464,7 @@ def _run_poses(s: _Session, outcome: RunOutcome, method: str) -> None:
         s.save(sample)
         s.pose_times.append(s.robot.clock.now() - t_pose)
         done_fit += pose.purpose == "fit"
-        if not replanned and cfg.plan.replan_after and done_fit >= cfg.plan.replan_after:
+        if not replanned and plan_settings.replan_after and done_fit >= plan_settings.replan_after:
             replanned = True
             try:
                 provisional = s.solve(("locate", "fit"), method="bundle")
@@ -445,12 +482,27 @@ def _run_poses(s: _Session, outcome: RunOutcome, method: str) -> None:
     outcome.result = tool_result
     gates = cfg.gates.gates()
     checks = check_result(result, gates, sum(sm.extra.get("purpose") != "holdout" for sm in s.writer.capture.samples))
-    if cfg.plan.holdout_poses:
+    if verify_tolerance_mm is not None:
+        outcome.deviation_mm = float(np.linalg.norm(tool_result.tcp_m - outcome.previous_tcp_m) / MM)
+        checks.append(GateCheck("deviation", outcome.deviation_mm, verify_tolerance_mm,
+                                outcome.deviation_mm <= verify_tolerance_mm, "mm"))
+    elif plan_settings.holdout_poses:
         worst = max(outcome.holdout_errors_mm) if outcome.holdout_errors_mm else float("nan")
         checks.append(GateCheck("holdout_error", worst, gates.max_holdout_error_mm,
                                 bool(outcome.holdout_errors_mm) and worst <= gates.max_holdout_error_mm, "mm"))
     outcome.checks = checks
-    if not all_passed(checks):
+    if verify_tolerance_mm is not None:
+        dev = outcome.deviation_mm
+        if not all_passed([c for c in checks if c.name != "deviation"]):
+            failed = ", ".join(f"{c.name} {c.value:.3g} > {c.limit:.3g}" for c in checks if not c.passed)
+            outcome.exit_code, outcome.status = 4, "gates_failed"
+            outcome.message = f"verify: inconclusive, the few poses failed their quality checks ({failed})"
+        elif dev > verify_tolerance_mm:
+            outcome.exit_code, outcome.status = 4, "drifted"
+            outcome.message = f"verify: the TCP moved {dev:.3f} mm, beyond the {verify_tolerance_mm:g} mm tolerance"
+        else:
+            outcome.message = f"verify: the TCP is within {verify_tolerance_mm:g} mm (measured {dev:.3f} mm)"
+    elif not all_passed(checks):
         failed = ", ".join(f"{c.name} {c.value:.3g} > {c.limit:.3g}" for c in checks if not c.passed)
         outcome.exit_code, outcome.status = 4, "gates_failed"
         outcome.message = f"the result failed its quality checks ({failed}); nothing was written"
@@ -472,7 +524,7 @@ def _write_back(s: _Session, outcome: RunOutcome, write: bool) -> None:
             f"not the {np.round(new.translation_m / MM, 4).tolist()} mm written"
         )
     outcome.written = True
-    outcome.message = f"TCP {s.robot.describe_write()}"
+    outcome.message = f"TCP written: {s.robot.describe_write()}"
 
 
 def _return_to_start(s: _Session) -> None:
@@ -493,7 +545,8 @@ def _record(s: _Session, outcome: RunOutcome, started: str) -> None:
         t0 = time.perf_counter()
         res = outcome.result
         outcome.history_id = record_run(s.cfg.storage.history_db, RunRecord(
-            kind="calibrate", started_utc=started, finished_utc=utc_now(), status=outcome.status,
+            kind=outcome.kind, deviation_mm=outcome.deviation_mm, started_utc=started, finished_utc=utc_now(),
+            status=outcome.status,
             exit_code=outcome.exit_code, config_source=s.loaded.source, config_sha256=s.loaded.sha256,
             capture_file=outcome.capture_file, result=res.to_json() if res else None,
             gates=[c.to_json() for c in outcome.checks], tcp_mm=(res.tcp_m / MM).tolist() if res else None,

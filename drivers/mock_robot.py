@@ -111,4 +111,4 @@ class MockRobot(RobotAdapter):
             raise DeviceFault("mock robot: not connected")
 
     def describe_write(self) -> str:
-        return "kept by the mock controller for this session"
+        return "the mock controller keeps it for this session"

@@ -212,7 +212,7 @@ def _burst_residual_scale(x, obs, inlier, layout: _Layout, free_groups) -> np.nd
     σ²(1 − h)); an unscaled median-based threshold then flags ordinary measurements as outliers. A burst
     in a cell of c inlier bursts has leverage h_cell / c; a burst outside the fit has none.
     """
-    mean, weight = _means(obs.tof_s, inlier)
+    _, weight = _means(obs.tof_s, inlier)
     ok = weight > 0
     jac = _weighted_jacobian(x, obs, weight)[:, layout.mask(free_groups)]
     norms = np.linalg.norm(jac, axis=0)

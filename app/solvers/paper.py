@@ -6,6 +6,8 @@ have no latency; it is kept as the published reference (see ``bundle`` for the p
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from app.errors import InputError
@@ -50,7 +52,8 @@ def trilaterate_plate(lengths_m: np.ndarray, d1: float, d2: float) -> np.ndarray
 
 def solve(obs: Observations) -> SolveResult:
     d1, d2 = plate_sides(obs.receivers_m)
-    with np.errstate(invalid="ignore"):
+    with warnings.catch_warnings():  # a receiver with no echo in a sample gives NaN, as intended, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
         tof = np.nanmean(obs.tof_s, axis=1)  # the paper takes one burst; several are averaged
     lengths = tof * obs.speed_nominal_mps[:, None]
     c = trilaterate_plate(lengths, d1, d2)

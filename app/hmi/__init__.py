@@ -1,0 +1,1 @@
+"""The cell screen (``tcpcal serve``): one Calibrate button, live progress, accept/reject, abort."""
