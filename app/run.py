@@ -98,6 +98,7 @@ class RunOutcome:
     poses_planned: int = 0
     predicted_sigma_m: np.ndarray | None = None
     kind: str = "calibrate"
+    retakes: int = 0  # captures repeated because the joints moved during them
     deviation_mm: float | None = None  # verify: |measured TCP − the controller's TCP|
 
     def to_json(self) -> dict:
@@ -113,6 +114,7 @@ class RunOutcome:
             "gates": [c.to_json() for c in self.checks],
             "holdout_error_mm": self.holdout_errors_mm,
             "kind": self.kind,
+            "retakes": self.retakes,
         }
         if self.kind == "verify":
             out["deviation_mm"] = self.deviation_mm
@@ -147,6 +149,7 @@ class _Session:
         self.writer: CaptureWriter | None = None
         self.q_start: np.ndarray | None = None
         self.pose_times: list[float] = []
+        self.retakes = 0
 
     # ------------------------------------------------------------------------------------ devices
     def connect(self) -> None:
@@ -210,8 +213,10 @@ class _Session:
         m = self.cfg.motion
         clock = self.robot.clock
         tol = np.radians(m.joint_change_tolerance_deg)
-        for _ in range(m.max_retakes + 1):
+        for attempt in range(m.max_retakes + 1):
             self.check_cancel()
+            if attempt:
+                self.settle()  # whatever moved the arm, let it ring down before the retake
             t0 = clock.now()
             before = self.robot.read_joints()
             cap = self.rig.capture(self.cfg.rig.bursts)
@@ -219,7 +224,8 @@ class _Session:
             self.timing.capture_s += clock.now() - t0
             reading = cap.joints or before
             if cap.joints is None and np.max(np.abs(after.q_rad - before.q_rad)) > tol:
-                continue  # the arm moved during the capture: retake
+                self.retakes += 1  # the arm moved during the capture: retake
+                continue
             temp = cap.temperature_degc
             if self.cfg.rig.temperature.source == "fixed" and self.cfg.rig.temperature.fixed_degc is not None:
                 temp = self.cfg.rig.temperature.fixed_degc
@@ -397,6 +403,7 @@ def _execute(loaded, kind, write, method, on_progress, control, capture_dir, tol
         raise
     finally:
         if s is not None:
+            outcome.retakes = s.retakes
             _shielded(s.close)
             _record(s, outcome, started)
     return outcome

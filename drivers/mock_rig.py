@@ -21,6 +21,7 @@ from drivers.settings import RigSettings
 
 class MockRigSettings(RigSettings):
     burst_period_s: float = Field(default=0.02, gt=0, le=1)  # ring-down between bursts
+    bump_at_capture: tuple[int, ...] = ()  # captures (1-based) during which the arm is nudged 0.05°, for tests
 
 
 class MockRig(RigAdapter):
@@ -51,6 +52,7 @@ class MockRig(RigAdapter):
             dropout_rate=sim.dropout_rate,
         )
         self.rng = np.random.default_rng(sim.seed)
+        self.captures = 0
         kin = context.extras.get("kinematics")
         self.arm = build_model(kin) if kin is not None else None
 
@@ -77,6 +79,9 @@ class MockRig(RigAdapter):
         tip = pose.rotation @ self.truth.tcp_m + pose.translation_m
         tof[:, ~self._audible(pose.rotation, tip)] = np.nan
         clock.sleep(bursts * self.settings.burst_period_s)
+        self.captures += 1
+        if self.captures in self.settings.bump_at_capture and hasattr(self.robot, "disturb"):
+            self.robot.disturb(np.radians(np.full(len(reading.q_rad), 0.05)))
         return RigCapture(tof, float(sim.reported_temperature_degc[0]), self.truth.humidity_rh, t0,
                           clock.now() - t0)
 

@@ -89,6 +89,11 @@ class MockRobot(RobotAdapter):
         self._q = q
         self._arrived_at = self._clock.now()
 
+    def disturb(self, dq_rad: np.ndarray) -> None:
+        """Someone nudges the arm (the mock rig's ``bump_at_capture``): the joints jump and ring."""
+        self._q = self._q + np.asarray(dq_rad, float)
+        self._arrived_at = self._clock.now()
+
     def is_steady(self) -> bool:
         return bool(np.max(np.abs(self._ring(self._clock.now()))) < np.radians(1e-4))
 

@@ -165,3 +165,20 @@ def test_poses_preview_moves_nothing_and_plans_safely(make_config, cli):
     assert max(p["tilt_deg"] for p in plan["poses"]) <= cfg.plan.max_tilt_deg + 1e-6
     assert max(plan["predicted_sigma_mm"]) <= cfg.plan.target_sigma_mm or len(fit) == cfg.plan.max_poses
     assert not list((path.parent / "runs").glob("*"))  # no capture: nothing ran
+
+
+def test_a_capture_whose_joints_moved_is_retaken(make_config):
+    path = make_config({"rig": {"bump_at_capture": [6, 9]}})
+    out = calibrate(load_config(path))
+    assert out.exit_code == 0, out.message
+    assert out.retakes == 2
+    assert np.all(np.abs(out.result.tcp_m * 1e3 - _truth_mm(path)) <= 0.3)
+
+
+def test_the_mock_cell_never_imports_the_hardware_clients(make_config):
+    code = ("import sys; from app.config import load_config; from app.run import calibrate; "
+            f"o = calibrate(load_config({str(make_config())!r})); "
+            "bad = [m for m in ('rtde_control', 'rtde_receive', 'canopen', 'can') if m in sys.modules]; "
+            "print(o.exit_code, bad)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert proc.stdout.split() == ["0", "[]"], proc.stderr
