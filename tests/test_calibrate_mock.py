@@ -182,3 +182,11 @@ def test_the_mock_cell_never_imports_the_hardware_clients(make_config):
             "print(o.exit_code, bad)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=ROOT)
     assert proc.stdout.split() == ["0", "[]"], proc.stderr
+
+
+def test_a_poor_nominal_tcp_is_corrected_by_replanning(make_config):
+    path = make_config({"tool": {"nominal_tcp_mm": [20, -15, 150]}})  # 36 mm from the truth
+    out = calibrate(load_config(path))
+    assert out.exit_code == 0, out.message
+    err = np.abs(out.result.tcp_m * 1e3 - _truth_mm(path))
+    assert np.all(err <= 0.3) and np.all(err <= 3 * out.result.sigma_m * 1e3)
