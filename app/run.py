@@ -198,10 +198,10 @@ class _Session:
             r = self.robot.read_joints()
             now = clock.now()
             window.append((now, r.q_rad))
-            window = [(t, q) for t, q in window if now - t <= m.settle_window_s + 1e-9]
-            span = now - window[0][0]
+            while len(window) > 1 and now - window[1][0] >= m.settle_window_s:
+                window.pop(0)  # keep just enough readings to span the window
             qs = np.array([q for _, q in window])
-            if span >= m.settle_window_s * 0.999 and np.all(qs.max(axis=0) - qs.min(axis=0) <= tol):
+            if now - window[0][0] >= m.settle_window_s - 1e-9 and np.all(qs.max(axis=0) - qs.min(axis=0) <= tol):
                 break
             if now - t0 > m.settle_timeout_s:
                 raise DeviceFault(f"robot: the arm did not settle within {m.settle_timeout_s:g} s")

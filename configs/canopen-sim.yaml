@@ -1,0 +1,102 @@
+# A simulated CANopen cell: a UR5e-like arm of six CiA 402 drives (nodes 1-6) and the ultrasonic rig
+# board, all in-process on python-can's virtual bus. `tcpcal calibrate --config configs/canopen-sim.yaml`
+# needs nothing else. Units are in the key names: mm, deg, s. See docs/canopen-cell.md and
+# docs/rig-can-protocol.md.
+name: canopen-sim-cell
+
+robot:
+  type: canopen
+  model: ur5e
+  joint_limits_deg:
+    - [-360, -360, -180, -360, -360, -360]
+    - [360, 360, 180, 360, 360, 360]
+  bus: {interface: virtual, channel: tcpcal-sim, bitrate: 1000000}
+  motion: cia402-pp              # or external: another controller / hand guiding moves the arm
+  joints:                        # node, profile, counts per motor turn, gear, sign, joint angle at count 0
+    - {node: 1, profile: cia402, counts_per_rev: 4096, gear_ratio: 100, sign: 1, zero_offset_deg: 0}
+    - {node: 2, profile: cia402, counts_per_rev: 4096, gear_ratio: 100, sign: -1, zero_offset_deg: -90}
+    - {node: 3, profile: cia402, counts_per_rev: 4096, gear_ratio: 100, sign: 1, zero_offset_deg: 0}
+    - {node: 4, profile: cia402, counts_per_rev: 4096, gear_ratio: 100, sign: 1, zero_offset_deg: -90}
+    - {node: 5, profile: cia402, counts_per_rev: 4096, gear_ratio: 100, sign: -1, zero_offset_deg: 0}
+    - {node: 6, profile: cia402, counts_per_rev: 4096, gear_ratio: 50, sign: 1, zero_offset_deg: 0}
+  sync_period_s: 0.01
+  sync_timeout_s: 0.5            # generous: the simulated drives share this process (and its GIL); real drives: 0.05
+  heartbeat_ms: 50
+  heartbeat_timeout_s: 1.5
+  external: {tolerance_deg: 0.5, steady_deg_s: 0.05, steady_time_s: 0.1, timeout_s: 60}
+  write_back:
+    mode: sdo
+    node: 20                     # the robot controller's node: TCP in manufacturer objects 0x2200:1..6
+    objects:
+      - {axis: x_mm, index: 0x2200, subindex: 1, type: real32}
+      - {axis: y_mm, index: 0x2200, subindex: 2, type: real32}
+      - {axis: z_mm, index: 0x2200, subindex: 3, type: real32}
+      - {axis: rx_deg, index: 0x2200, subindex: 4, type: real32}
+      - {axis: ry_deg, index: 0x2200, subindex: 5, type: real32}
+      - {axis: rz_deg, index: 0x2200, subindex: 6, type: real32}
+  simulate:
+    start_joints_deg: [-0.42, -95.45, 89.01, -83.56, -90.0, -0.42]
+    time_scale: 5                # simulated drives move 5× faster than the profile says (quick demos)
+
+rig:
+  type: can
+  # no bus: the rig shares the CANopen bus and fires on the SYNC that latches the joints
+  trigger: sync
+  base_id: 0x120
+  receivers_mm: [[0, 0, 0], [400, 0, 0], [0, 400, 0], [400, 400, 0]]
+  bursts: 8
+  beam_half_angle_deg: 65
+  range_mm: [80, 900]
+  temperature: {source: rig, accuracy_degc: 0.5}
+  speed_of_sound: {model: linear}
+  simulate: {}
+
+tool:
+  nominal_tcp_mm: [0, 0, 180]
+  emitter_offset_mm: [0, 0, 0]
+  beam_axis: [0, 0, 1]
+
+plan:
+  poses: auto
+  min_poses: 10
+  max_poses: 24
+  target_sigma_mm: 0.1
+  max_tilt_deg: 30
+  height_mm: 350
+  clearance_mm: 150
+  holdout_poses: 2
+  replan_after: 6
+
+motion:
+  joint_speed_deg_s: 60
+  joint_accel_deg_s2: 150
+  settle_window_s: 0.1
+  settle_tolerance_deg: 0.005
+
+safety:
+  max_joint_speed_deg_s: 60
+  max_joint_accel_deg_s2: 150
+  envelope_min_mm: [-900, -700, 50]
+  envelope_max_mm: [0, 500, 1000]
+
+gates:
+  max_sigma_mm: 0.3
+  max_residual_rms_s: 5.0e-6
+  max_rejected_fraction: 0.25
+  max_holdout_error_mm: 1.0
+
+storage:
+  capture_dir: runs
+  history_db: runs/history.sqlite
+
+simulation:
+  true_tcp_mm: [1.5, -2.0, 182.0]
+  rig_pose: {xyz_mm: [-650, -330, 0], rpy_deg: [0.3, -0.2, 1.0]}
+  temperature_degc: 22.0
+  humidity_rh: 0.45
+  sensor_bias_degc: 0.5
+  latency_s: [9.0e-6, 11.0e-6, 10.0e-6, 8.0e-6]
+  tof_noise_s: 1.0e-6
+  cycle_skip_rate: 0.02
+  dropout_rate: 0.01
+  seed: 7
