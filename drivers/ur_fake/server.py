@@ -1,0 +1,319 @@
+"""The fake controller's network side: RTDE (30004), the dashboard (29999), the script port (30003)
+and a small line-based control port (30099) for tests to inject faults and read the state.
+
+One thread per connection; all state lives in ``Controller`` under its lock. The RTDE sender pushes
+output packages at the rate each client asked for, without pause (ur_rtde drops a link silent for
+2.5 s), and answers every handshake request (its handshake reads have no timeout).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import select
+import socket
+import struct
+import threading
+import time
+
+from drivers.ur_fake.controller import FAULTS, PLAYING, STOPPED, Controller
+
+DASHBOARD_PORT, SCRIPT_PORT, RTDE_PORT, CONTROL_PORT = 29999, 30003, 30004, 30099
+
+# RTDE message types
+RTDE_VERSION, RTDE_URCONTROL, RTDE_TEXT = ord("V"), ord("v"), ord("M")
+RTDE_OUTPUTS, RTDE_INPUTS, RTDE_START, RTDE_PAUSE, RTDE_DATA = ord("O"), ord("I"), ord("S"), ord("P"), ord("U")
+
+_FMT = {"DOUBLE": ">d", "INT32": ">i", "UINT32": ">I", "UINT64": ">Q", "UINT8": ">B", "BOOL": ">?",
+        "VECTOR6D": ">6d", "VECTOR3D": ">3d", "VECTOR6INT32": ">6i", "VECTOR6UINT32": ">6I"}
+_OUTPUT_TYPES = {
+    "timestamp": "DOUBLE", "actual_q": "VECTOR6D", "target_q": "VECTOR6D", "actual_qd": "VECTOR6D",
+    "target_qd": "VECTOR6D", "actual_TCP_pose": "VECTOR6D", "target_TCP_pose": "VECTOR6D",
+    "actual_TCP_speed": "VECTOR6D", "robot_mode": "INT32", "safety_mode": "INT32", "runtime_state": "UINT32",
+    "robot_status_bits": "UINT32", "safety_status_bits": "UINT32", "speed_scaling": "DOUBLE",
+    "target_speed_fraction": "DOUBLE", "actual_execution_time": "DOUBLE", "joint_mode": "VECTOR6INT32",
+    "actual_digital_input_bits": "UINT64", "actual_digital_output_bits": "UINT64",
+}
+_OUTPUT_TYPES.update({f"output_int_register_{i}": "INT32" for i in range(3)})
+_OUTPUT_TYPES.update({f"output_double_register_{i}": "DOUBLE" for i in range(6)})
+
+
+def _input_type(name: str) -> str:
+    if name.startswith("input_int_register_"):
+        return "INT32"
+    if name.startswith("input_double_register_"):
+        return "DOUBLE"
+    if name.startswith("input_bit_register_"):
+        return "BOOL"
+    if name == "external_force_torque":
+        return "VECTOR6D"
+    return "NOT_FOUND"
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes:
+    data = b""
+    while len(data) < n:
+        chunk = sock.recv(n - len(data))
+        if not chunk:
+            raise ConnectionError("peer closed")
+        data += chunk
+    return data
+
+
+def _pack(kind: int, payload: bytes = b"") -> bytes:
+    return struct.pack(">HB", 3 + len(payload), kind) + payload
+
+
+class FakeUR:
+    """All listeners of one fake controller on one loopback address."""
+
+    def __init__(self, host: str, controller: Controller, verbose: bool = False):
+        self.host = host
+        self.ctl = controller
+        self.verbose = verbose
+        self.stop_event = threading.Event()
+        self.listeners: list[socket.socket] = []
+        controller.vanish = self.vanish  # type: ignore[method-assign]
+
+    def log(self, msg: str) -> None:
+        if self.verbose:
+            print(f"[fake-ur {self.host}] {msg}", flush=True)
+
+    # ------------------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        for port, handler in ((DASHBOARD_PORT, self._dashboard), (SCRIPT_PORT, self._script),
+                              (RTDE_PORT, self._rtde), (CONTROL_PORT, self._control)):
+            sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((self.host, port))
+            sock.listen(8)
+            self.listeners.append(sock)
+            threading.Thread(target=self._accept, args=(sock, handler), daemon=True,
+                             name=f"accept-{port}").start()
+
+    def _accept(self, sock: socket.socket, handler) -> None:
+        while not self.stop_event.is_set():
+            try:
+                conn, _ = sock.accept()
+            except OSError:
+                return
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            threading.Thread(target=self._guard, args=(handler, conn), daemon=True).start()
+
+    def _guard(self, handler, conn: socket.socket) -> None:
+        try:
+            handler(conn)
+        except (OSError, ConnectionError, struct.error):
+            pass
+        finally:
+            with contextlib.suppress(OSError):
+                conn.close()
+
+    def vanish(self) -> None:
+        """The controller disappears: every socket closes at once, as when the process dies."""
+        self.log("vanishing")
+        os._exit(0)
+
+    def _frozen_wait(self) -> None:
+        while self.ctl.frozen and not self.stop_event.is_set():
+            time.sleep(0.05)
+
+    # ------------------------------------------------------------------------------ dashboard
+    def _dashboard(self, conn: socket.socket) -> None:
+        if self.ctl.dashboard_mute:
+            while conn.recv(1024):  # accept and never answer, as a hung dashboard server
+                pass
+            return
+        conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
+        buf = b""
+        while True:
+            data = conn.recv(1024)
+            if not data:
+                return
+            buf += data
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                self._frozen_wait()
+                if self.ctl.dashboard_mute:
+                    continue
+                reply = self._dashboard_reply(line.decode(errors="replace").strip())
+                if reply is None:
+                    return
+                conn.sendall(reply.encode() + b"\n")
+
+    def _dashboard_reply(self, cmd: str) -> str | None:
+        ctl = self.ctl
+        with ctl.lock:
+            ctl.tick()
+            low = cmd.lower()
+            if cmd == "PolyscopeVersion":
+                return "URSoftware {}.{}.{}.{} (Mar 15 2021)".format(*ctl.VERSION)
+            if low == "get serial number":
+                return "20185500042"
+            if low == "is in remote control":
+                return "true"
+            if low == "get robot model":
+                return "UR5"
+            if low == "robotmode":
+                return "Robotmode: RUNNING"
+            if low == "safetystatus" or low == "safetymode":
+                names = {1: "NORMAL", 3: "PROTECTIVE_STOP", 7: "ROBOT_EMERGENCY_STOP"}
+                return f"{'Safetystatus' if low == 'safetystatus' else 'Safetymode'}: {names[ctl.safety_mode]}"
+            if low == "programstate":
+                state = "PLAYING" if ctl.runtime_state == PLAYING else "PAUSED" if ctl.runtime_state == 4 else "STOPPED"
+                return f"{state} {ctl.program}"
+            if low == "running":
+                return f"Program running: {'true' if ctl.runtime_state == PLAYING else 'false'}"
+            if low == "stop":
+                ctl.counts["dashboard_stop"] += 1
+                if ctl.runtime_state != STOPPED:
+                    ctl._halt(0.05)
+                    ctl._end_program()
+                return "Stopped"
+            if low.startswith("load installation "):
+                return ctl.load_installation(cmd.split(" ", 2)[2].strip())
+            if low == "get loaded installation" or low == "get loaded program":
+                return f"Loaded {'installation' if 'installation' in low else 'program'}: " + (
+                    ctl.installation if "installation" in low else ctl.program)
+            if low == "unlock protective stop":
+                if ctl.safety_mode == 3:
+                    ctl.safety_mode = 1
+                return "Protective stop releasing"
+            if low == "close safety popup":
+                return "closing safety popup"
+            if low == "quit":
+                return None
+            return f"could not understand: '{cmd}'"
+
+    # ---------------------------------------------------------------------------- script port
+    def _script(self, conn: socket.socket) -> None:
+        buf = ""
+        name: str | None = None
+        while True:
+            data = conn.recv(65536)
+            if not data:
+                return
+            buf += data.decode(errors="replace")
+            while "\n" in buf:
+                line, buf = buf.split("\n", 1)
+                if name is None and line.startswith("def ") and line.rstrip().endswith(":"):
+                    name = line[4:].split("(")[0].strip()
+                elif name is not None and line.rstrip() == "end":
+                    self._frozen_wait()
+                    with self.ctl.lock:
+                        if name == "rtde_control":
+                            self.ctl.start_control_script()
+                        else:
+                            self.ctl.start_other_program(name)
+                    self.log(f"program {name} received")
+                    name = None
+
+    # ---------------------------------------------------------------------------------- RTDE
+    def _rtde(self, conn: socket.socket) -> None:
+        outputs: list[tuple[str, str]] = []
+        period = 1 / 125
+        inputs: dict[int, list[tuple[str, str]]] = {}
+        started = False
+        next_send = 0.0
+        buf = b""
+        while True:
+            if self.ctl.frozen:
+                self._frozen_wait()
+            timeout = max(0.0, next_send - time.monotonic()) if started else 1.0
+            readable, _, _ = select.select([conn], [], [], timeout)
+            if readable:
+                data = conn.recv(65536)
+                if not data:
+                    return
+                buf += data
+                while len(buf) >= 3:
+                    size, kind = struct.unpack(">HB", buf[:3])
+                    if size < 3 or len(buf) < size:
+                        break
+                    payload, buf = buf[3:size], buf[size:]
+                    if kind == RTDE_VERSION:
+                        conn.sendall(_pack(RTDE_VERSION, b"\x01"))
+                    elif kind == RTDE_URCONTROL:
+                        conn.sendall(_pack(RTDE_URCONTROL, struct.pack(">4I", *self.ctl.VERSION)))
+                    elif kind == RTDE_OUTPUTS:
+                        freq = struct.unpack(">d", payload[:8])[0]
+                        names = [n for n in payload[8:].decode().split(",") if n]
+                        outputs = [(n, _OUTPUT_TYPES.get(n, "NOT_FOUND")) for n in names]
+                        period = 1 / min(max(freq, 1.0), 500.0)
+                        types = ",".join(t for _, t in outputs)
+                        conn.sendall(_pack(RTDE_OUTPUTS, b"\x01" + types.encode()))
+                    elif kind == RTDE_INPUTS:
+                        names = [n for n in payload.decode().split(",") if n]
+                        rid = len(inputs) + 1
+                        inputs[rid] = [(n, _input_type(n)) for n in names]
+                        types = ",".join(t for _, t in inputs[rid])
+                        conn.sendall(_pack(RTDE_INPUTS, bytes([rid]) + types.encode()))
+                    elif kind == RTDE_START:
+                        started = all(t != "NOT_FOUND" for _, t in outputs) and bool(outputs)
+                        conn.sendall(_pack(RTDE_START, b"\x01" if started else b"\x00"))
+                        next_send = time.monotonic()
+                    elif kind == RTDE_PAUSE:
+                        started = False
+                        conn.sendall(_pack(RTDE_PAUSE, b"\x01"))
+                    elif kind == RTDE_DATA:
+                        self._on_data(payload, inputs)
+            if started and time.monotonic() >= next_send and not self.ctl.frozen:
+                conn.sendall(self._package(outputs))
+                next_send += period
+                if next_send < time.monotonic() - period:
+                    next_send = time.monotonic() + period
+
+    def _on_data(self, payload: bytes, inputs: dict[int, list[tuple[str, str]]]) -> None:
+        fields = inputs.get(payload[0])
+        if fields is None:
+            return
+        values: dict[str, float | int] = {}
+        offset = 1
+        for name, kind in fields:
+            fmt = _FMT.get(kind)
+            if fmt is None:
+                return
+            n = struct.calcsize(fmt)
+            if offset + n > len(payload):
+                break  # a short package: the registers it lacks keep their values
+            vals = struct.unpack(fmt, payload[offset:offset + n])
+            offset += n
+            values[name] = vals[0] if len(vals) == 1 else list(vals)
+        with self.ctl.lock:
+            self.ctl.on_inputs(values)
+
+    def _package(self, outputs: list[tuple[str, str]]) -> bytes:
+        with self.ctl.lock:
+            snap = self.ctl.snapshot()
+        parts = [b"\x01"]
+        for name, kind in outputs:
+            v = snap.get(name, 0)
+            parts.append(struct.pack(_FMT[kind], *(v if isinstance(v, list | tuple) else [v])))
+        return _pack(RTDE_DATA, b"".join(parts))
+
+    # ------------------------------------------------------------------------------- control
+    def _control(self, conn: socket.socket) -> None:
+        """Test hooks, one command a line: ``state``, ``fault KIND``, ``fault KIND at_move N``."""
+        f = conn.makefile("rw", encoding="utf-8", newline="\n")
+        for line in f:
+            words = line.split()
+            if not words:
+                continue
+            reply: dict = {"ok": True}
+            if words[0] == "state":
+                reply = self.ctl.state_report()
+            elif words[0] == "fault" and len(words) >= 2 and words[1] in (*FAULTS, "reset"):
+                if len(words) == 4 and words[2] == "at_move":
+                    with self.ctl.lock:
+                        self.ctl.faults[words[1]] = self.ctl.counts["movej"] + int(words[3])
+                else:
+                    f.write(json.dumps(reply) + "\n")
+                    f.flush()
+                    with self.ctl.lock:
+                        self.ctl.inject(words[1])
+                    continue
+            else:
+                reply = {"ok": False, "error": f"unknown command {line.strip()!r}"}
+            f.write(json.dumps(reply) + "\n")
+            f.flush()
