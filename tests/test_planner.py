@@ -8,8 +8,7 @@ import pytest
 from app.config import load_config
 from app.geometry import MM, Pose
 from app.kinematics import build_model
-from app.planner import (PlanContext, audible, locate_poses, plan_poses, predicted_tcp_sigma, rig_from_locate,
-                         select)
+from app.planner import PlanContext, audible, locate_poses, plan_poses, predicted_tcp_sigma, rig_from_locate, select
 from app.safety import SafetyLimits, path_violation, pose_violation
 from app.solvers.pose_set import rotation_spread
 
@@ -55,7 +54,7 @@ def test_greedy_pick_beats_random_picks_of_the_same_size(cell):
 
     pool = candidates(ctx, np.radians(cfg.plan.max_tilt_deg), cfg.plan.height_mm * MM, 200,
                       np.random.default_rng(1))
-    chosen, sigma = select(ctx, pool, [], 10, 10, None)
+    _chosen, sigma = select(ctx, pool, [], 10, 10, None)
     rng = np.random.default_rng(2)
     random_sigmas = [np.linalg.norm(predicted_tcp_sigma(ctx, [pool[i] for i in rng.choice(len(pool), 10, False)]))
                      for _ in range(20)]
