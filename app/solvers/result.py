@@ -47,8 +47,9 @@ class SolveResult:
             out["residual_rms_s"] = float(self.residual_rms_s)
         if self.rig_pose is not None:
             out["rig_pose"] = self.rig_pose.to_mm_rotvec()
-        if self.speed_of_sound_mps is not None:
+        # A group held at its prior was not estimated: the spec says such fields are omitted.
+        if self.speed_of_sound_mps is not None and "speed of sound" not in self.held_fixed:
             out["speed_of_sound_mps"] = float(self.speed_of_sound_mps)
-        if self.receiver_latency_s is not None:
+        if self.receiver_latency_s is not None and "receiver latency" not in self.held_fixed:
             out["receiver_latency_s"] = np.asarray(self.receiver_latency_s, float).tolist()
         return out
