@@ -92,7 +92,8 @@ def test_stop_is_safe_any_time_and_quick_stops_the_drives(cell):
     ("bus_error", None, r"bus virtual:tcpcal-sim: 10 error frames|bus virtual:tcpcal-sim: 5 error frames"),
 ])
 def test_fault_during_motion_stops_every_drive_and_names_the_node(tmp_path, fault, node, pattern):
-    path = write_config(tmp_path, {"robot": {"simulate": {
+    # a short heartbeat timeout so the loss is seen within the move (the sim config is generous for load)
+    path = write_config(tmp_path, {"robot": {"heartbeat_timeout_s": 0.3, "simulate": {
         "start_joints_deg": [-0.42, -95.45, 89.01, -83.56, -90.0, -0.42], "time_scale": 2,
         "faults": [{"fault": fault, "node": node, "at_move": 2, "delay_s": 0.03}]}}})
     c = Cell(path, rig=False)
