@@ -23,6 +23,7 @@ from app.errors import DegenerateError, DeviceFault, InputError, TcpcalError
 from app.geometry import MM, Pose
 from app.history import RunRecord, record_run
 from app.kinematics import build_model
+from app.motion_timing import trapezoid_duration
 from app.planner import PlanContext, PlannedPose, locate_poses, plan_poses, replan, rig_from_locate
 from app.quality import GateCheck, all_passed, check_result
 from app.ranging import multilaterate
@@ -571,8 +572,6 @@ def preview_plan(loaded: LoadedConfig) -> dict:
     The rig is assumed parallel to the base here; the real run measures its rotation with three short
     translations first, so its poses differ slightly from this preview.
     """
-    from drivers.mock_robot import trapezoid_duration
-
     s = _Session(loaded, None, RunControl(), None)
     try:
         s.connect()

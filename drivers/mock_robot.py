@@ -16,6 +16,7 @@ from pydantic import Field
 from app.errors import DeviceFault
 from app.geometry import MM, Pose
 from app.kinematics import build_model
+from app.motion_timing import trapezoid_duration
 from drivers.base import AdapterContext, Clock, JointReading, RobotAdapter, SimClock
 from drivers.settings import RobotSettings
 
@@ -27,15 +28,6 @@ class MockRobotSettings(RobotSettings):
     ring_time_constant_s: float = Field(default=0.06, gt=0)
     fault_at_move: int | None = None  # raise a device fault on this move (1-based), for tests
     hang_at_move: int | None = None  # block forever on this move (a crash test kills the process)
-
-
-def trapezoid_duration(distance: float, speed: float, accel: float) -> float:
-    """Time to travel ``distance`` from rest to rest with limited speed and acceleration."""
-    if distance <= 0:
-        return 0.0
-    if distance >= speed**2 / accel:
-        return distance / speed + speed / accel
-    return 2.0 * np.sqrt(distance / accel)
 
 
 class MockRobot(RobotAdapter):

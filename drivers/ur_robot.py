@@ -32,6 +32,7 @@ from pydantic import Field, model_validator
 
 from app.errors import DeviceFault
 from app.geometry import Pose, matrix_to_rotvec, rotvec_to_matrix
+from app.motion_timing import trapezoid_duration
 from drivers.base import AdapterContext, Clock, JointReading, RobotAdapter, WallClock
 from drivers.settings import RobotSettings
 
@@ -191,7 +192,17 @@ class URRobot(RobotAdapter):
         except (RuntimeError, ValueError) as exc:
             self.close()
             raise DeviceFault(f"{self.name}: cannot start ur_rtde's control script: {_first_line(exc)}") from None
+        self._await_playing()
         self.check()
+
+    def _await_playing(self) -> None:
+        """The receive interface may still hold the state from before the script upload: wait for PLAYING."""
+        r = self._receive
+        deadline = time.monotonic() + self.settings.connect_timeout_s
+        while time.monotonic() < deadline:
+            if self._call("runtime state", r.getRuntimeState) == RUNTIME_PLAYING:
+                return
+            time.sleep(1.0 / self.settings.rtde_frequency_hz)  # one RTDE cycle: the next state arrives
 
     def _probe(self) -> None:
         """Talk to the dashboard and the RTDE handshake with timeouts before the unboundable constructors."""
@@ -264,7 +275,7 @@ class URRobot(RobotAdapter):
         c, r = self._control, self._receive
         target = np.asarray(q_rad, float)
         here = np.asarray(self._call("getActualQ", r.getActualQ), float)
-        planned = _trapezoid(float(np.max(np.abs(target - here))), speed_rad_s, accel_rad_s2)
+        planned = trapezoid_duration(float(np.max(np.abs(target - here))), speed_rad_s, accel_rad_s2)
         ok = self._call("moveJ", c.moveJ, target.tolist(), float(speed_rad_s), float(accel_rad_s2), True)
         if not ok:
             self.check()
@@ -470,14 +481,6 @@ def _ps_at_least(version: str, major: int, minor: int) -> bool:
 
     m = re.search(r"(\d+)\.(\d+)\.\d+", version)
     return bool(m) and (int(m.group(1)), int(m.group(2))) >= (major, minor)
-
-
-def _trapezoid(distance: float, speed: float, accel: float) -> float:
-    if distance <= 0:
-        return 0.0
-    if distance >= speed**2 / accel:
-        return distance / speed + speed / accel
-    return 2.0 * math.sqrt(distance / accel)
 
 
 def _first_line(exc: BaseException) -> str:

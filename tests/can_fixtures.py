@@ -6,26 +6,16 @@ name, so tests in one process never hear each other.
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 
 import yaml
 
 from app.config import load_config
 from drivers.base import AdapterContext, WallClock
+from tests.conftest import merge_config as merge
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "configs" / "canopen-sim.yaml"
-
-
-def merge(base: dict, overrides: dict) -> dict:
-    out = copy.deepcopy(base)
-    for key, value in overrides.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = merge(out[key], value)
-        else:
-            out[key] = value
-    return out
 
 
 def write_config(tmp_path: Path, overrides: dict | None = None, name: str = "canopen.yaml") -> Path:

@@ -15,11 +15,11 @@ ROOT = Path(__file__).resolve().parents[1]
 MOCK_CONFIG = ROOT / "configs" / "mock.yaml"
 
 
-def _merge(base: dict, overrides: dict) -> dict:
+def merge_config(base: dict, overrides: dict) -> dict:
     out = copy.deepcopy(base)
     for key, value in overrides.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+            out[key] = merge_config(out[key], value)
         elif value is None:
             out.pop(key, None)
         else:
@@ -34,7 +34,7 @@ def make_config(tmp_path):
     def make(overrides: dict | None = None, name: str = "cell.yaml") -> Path:
         doc = yaml.safe_load(MOCK_CONFIG.read_text())
         doc["storage"] = {"capture_dir": str(tmp_path / "runs"), "history_db": str(tmp_path / "history.sqlite")}
-        doc = _merge(doc, overrides or {})
+        doc = merge_config(doc, overrides or {})
         path = tmp_path / name
         path.write_text(yaml.safe_dump(doc, sort_keys=False))
         return path
