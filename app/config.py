@@ -103,13 +103,20 @@ class VerifySettings(_Section):
 
 
 class ButtonSettings(_Section):
-    """A physical start button: a CAN frame with this id on this bus starts a run from ``tcpcal serve``."""
+    """A physical start button for ``tcpcal serve``.
 
-    type: Literal["can"] = "can"
+    ``can``: a CAN frame with ``can_id`` on the bus (``interface``, ``channel``) starts a run.
+    ``ur_input``: a rising edge on digital input ``input`` of the UR controller at ``host`` starts a run.
+    """
+
+    type: Literal["can", "ur_input"] = "can"
     interface: str = "socketcan"
     channel: str = "can0"
     can_id: int = Field(default=0x7E0, ge=0, le=0x1FFFFFFF)
     bitrate: int | None = None
+    host: str = "127.0.0.1"
+    input: int = Field(default=0, ge=0, le=17)  # 0–7 standard, 8–15 configurable, 16–17 tool inputs
+    poll_s: float = Field(default=0.05, gt=0, le=1)
 
 
 class RigPoseSettings(_Section):

@@ -34,7 +34,12 @@ class ButtonListener(can.Listener):
         self.bus.shutdown()
 
 
-def start_button_listener(settings, service: CellService) -> ButtonListener:
+def start_button_listener(settings, service: CellService):
+    """The listener for the config's ``button`` section; ``close()`` it when serving ends."""
+    if settings.type == "ur_input":
+        from app.hmi.ur_button import URInputButton
+
+        return URInputButton(settings.host, settings.input, settings.poll_s, service)
     kwargs = {"interface": settings.interface, "channel": settings.channel}
     if settings.bitrate:
         kwargs["bitrate"] = settings.bitrate
