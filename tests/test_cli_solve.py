@@ -229,3 +229,23 @@ def test_entry_point_degenerate_is_exit_3(tmp_path: Path) -> None:
     assert proc.returncode == 3 and "Traceback" not in proc.stderr
     assert proc.stderr.count("\n") == 1 and "only 2 usable sample" in proc.stderr
 
+
+
+def test_solve_adds_the_tools_emitter_offset_that_calibrate_recorded(make_config, cli, tmp_path):
+    from app.config import load_config
+    from app.run import calibrate
+
+    path = make_config({"tool": {"emitter_offset_mm": [0, 0, 12.0]}, "simulation": {"seed": 3}})
+    out = calibrate(load_config(path), write=False)
+    assert out.exit_code == 0, out.message
+    proc = cli("solve", out.capture_file, "--json")
+    assert proc.returncode == 0, proc.stderr
+    tcp = np.asarray(json.loads(proc.stdout)["tcp_mm"])
+    truth = np.asarray(load_config(path).config.simulation.true_tcp_mm)
+    assert np.all(np.abs(tcp - truth) < 0.35)  # all samples, hold-outs too: close to the run's own answer
+    doc = json.loads(Path(out.capture_file).read_text())
+    doc["tool"]["emitter_offset_mm"] = [0, "twelve", 0]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(doc))
+    proc = cli("solve", str(bad))
+    assert proc.returncode == 2 and "tool.emitter_offset_mm" in proc.stderr
