@@ -7,6 +7,8 @@ Pure functions on arrays in SI.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 CYCLE_40KHZ_S = 25e-6  # one period of a 40 kHz burst: the size of a cycle skip
@@ -71,3 +73,10 @@ def multilaterate(distances_m: np.ndarray, receivers_m: np.ndarray) -> np.ndarra
             p_local = xy
         out[i] = centroid + p_local @ axes
     return out
+
+
+def burst_median(tof_s: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Median over bursts per receiver, robust to a cycle skip; NaN where a receiver never heard."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN receiver gives NaN, as intended
+        return np.nanmedian(tof_s, axis=axis)

@@ -26,7 +26,7 @@ from app.kinematics import build_model
 from app.motion_timing import trapezoid_duration
 from app.planner import PlanContext, PlannedPose, locate_poses, plan_poses, replan, rig_from_locate
 from app.quality import GateCheck, all_passed, check_result
-from app.ranging import multilaterate
+from app.ranging import burst_median, multilaterate
 from app.safety import SafetyLimits, path_violation
 from app.solvers import get_solver
 from app.solvers.observations import observations_from_capture
@@ -271,8 +271,7 @@ class _Session:
         for i, s in enumerate(cap.samples):
             if s.extra.get("purpose") != "holdout":
                 continue
-            with np.errstate(invalid="ignore"):
-                tof = np.nanmedian(s.tof_s, axis=0) - result.receiver_latency_s
+            tof = burst_median(s.tof_s) - result.receiver_latency_s
             measured_rig = multilaterate((tof * obs.speed_nominal_mps[i] * scale)[None], cap.receivers_m)[0]
             if not np.all(np.isfinite(measured_rig)):
                 continue
@@ -297,8 +296,7 @@ def _plan_context(s: _Session, q_start: np.ndarray, rig: Pose, emitter: np.ndarr
 def _locate_tip(s: _Session, sample: Sample, where: str) -> np.ndarray:
     cap = s.writer.capture
     speed = cap.speed_of_sound.speed(sample.temperature_degc, sample.humidity_rh)
-    with np.errstate(invalid="ignore"):
-        tof = np.nanmedian(sample.tof_s, axis=0)
+    tof = burst_median(sample.tof_s)
     tip = multilaterate((tof * speed)[None], cap.receivers_m)[0]
     if not np.all(np.isfinite(tip)):
         heard = int(np.isfinite(tof).sum())
@@ -578,8 +576,7 @@ def preview_plan(loaded: LoadedConfig) -> dict:
         s.q_start = s.robot.read_joints().q_rad
         cap = s.rig.capture(s.cfg.rig.bursts)
         speed = _sos(loaded).speed(cap.temperature_degc, cap.humidity_rh)
-        with np.errstate(invalid="ignore"):
-            tof = np.nanmedian(cap.tof_s, axis=0)
+        tof = burst_median(cap.tof_s)
         tip = multilaterate((tof * speed)[None], s.cfg.receivers_m)[0]
         if not np.all(np.isfinite(tip)):
             raise DegenerateError("locate: the rig does not hear the tool at the start pose; put the tip above the "

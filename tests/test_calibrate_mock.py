@@ -190,3 +190,9 @@ def test_a_poor_nominal_tcp_is_corrected_by_replanning(make_config):
     assert out.exit_code == 0, out.message
     err = np.abs(out.result.tcp_m * 1e3 - _truth_mm(path))
     assert np.all(err <= 0.3) and np.all(err <= 3 * out.result.sigma_m * 1e3)
+
+
+@pytest.mark.filterwarnings("error")
+def test_a_receiver_silent_in_a_holdout_pose_prints_no_warning(make_config):
+    path = make_config({"simulation": {"seed": 5}, "plan": {"seed": 5}})  # seed 5 drops a whole receiver there
+    assert calibrate(load_config(path)).exit_code == 0

@@ -13,7 +13,6 @@ and reported; a sample most of whose times are outliers is rejected whole (a bad
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 from itertools import product
 
@@ -23,7 +22,7 @@ from scipy.optimize import least_squares
 
 from app.errors import DegenerateError
 from app.geometry import Pose, project_to_rotation
-from app.ranging import multilaterate, tip_positions
+from app.ranging import burst_median, multilaterate, tip_positions
 from app.solvers.observations import Observations
 from app.solvers.pose_set import check_pose_set
 from app.solvers.result import Outlier, SolveResult
@@ -238,9 +237,7 @@ def solve(obs: Observations, options: BundleOptions | None = None) -> SolveResul
     valid = np.isfinite(obs.tof_s)
     has_data = valid.any(axis=(1, 2))
     check_pose_set(obs.flange_rotations[has_data])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN receivers give NaN, as intended
-        median = np.nanmedian(obs.tof_s, axis=1)
+    median = burst_median(obs.tof_s, axis=1)
     x = initial_guess(obs, median, layout)
     prior = layout.prior_sigmas(opts, obs.speed_prior_rel_sigma)
     sigma_t = opts.timing_noise_s
