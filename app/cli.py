@@ -176,11 +176,14 @@ def verify_cmd(config_path: str | None, tolerance_mm: float | None, recalibrate:
 @click.option("--token", envvar="TCPCAL_TOKEN", default=None, help="Required to bind to a non-loopback address.")
 def serve(config_path: str | None, host: str, port: int, token: str | None) -> None:
     """The cell screen: a local web page with one Calibrate button."""
+    import logging
+
     from app.config import load_config
     from app.hmi.button import start_button_listener
     from app.hmi.server import check_bind, serve_forever
     from app.hmi.service import CellService
 
+    logging.basicConfig(level=logging.INFO, format="tcpcal: %(name)s: %(message)s")
     check_bind(host, token)
     loaded = load_config(config_path)
     service = CellService(loaded)

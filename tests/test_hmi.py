@@ -10,7 +10,7 @@ import pytest
 
 from app.config import load_config
 from app.errors import InputError
-from app.hmi.button import ButtonListener
+from app.hmi.can_button import ButtonListener
 from app.hmi.server import check_bind, create_app
 from app.hmi.service import CellService
 from app.lock import CellBusy, cell_lock

@@ -85,7 +85,7 @@ class FakeUR:
         raise RuntimeError(f"the fake UR controller on {self.host} did not start: {out.strip()}")
 
     def control(self, command: str, timeout: float = 5.0) -> dict:
-        """One line to the fake's control port (state, fault KIND, fault KIND at_move N)."""
+        """One line to the fake's control port (state, fault KIND, fault KIND at_move N, set_input BIT 0|1)."""
         with socket.create_connection((self.host, CONTROL_PORT), timeout=timeout) as s:
             s.sendall(command.encode() + b"\n")
             f = s.makefile("r")
@@ -93,6 +93,12 @@ class FakeUR:
 
     def state(self) -> dict:
         return self.control("state")
+
+    def set_input(self, bit: int, high: bool) -> None:
+        """Drive digital input ``bit`` (0–7 standard, 8–15 configurable, 16–17 tool), as a wired button."""
+        reply = self.control(f"set_input {int(bit)} {1 if high else 0}")
+        if not reply.get("ok"):
+            raise ValueError(f"the fake UR controller refused set_input {bit}: {reply.get('error')}")
 
     def alive(self) -> bool:
         return self.proc.poll() is None

@@ -1,37 +1,12 @@
-"""A physical Calibrate button: a CAN frame with the configured id starts a run, as the screen's does.
+"""Physical start buttons for the cell screen, chosen by the config's ``button.type``.
 
-The bus is opened with python-can from the config's ``button`` section (any python-can interface;
-the tests use the in-process ``virtual`` one). A press while a run is going is ignored, as on the screen.
+Each kind lives in its own module and is imported only when chosen, so a CAN-button cell needs no
+ur_rtde and a UR-input cell needs no python-can.
 """
 
 from __future__ import annotations
 
-import contextlib
-
-import can
-
-from app.hmi.service import Busy, CellService
-
-
-class ButtonListener(can.Listener):
-    def __init__(self, bus: can.BusABC, can_id: int, service: CellService):
-        self.bus = bus
-        self.can_id = can_id
-        self.service = service
-        self.presses = 0
-        self.notifier = can.Notifier(bus, [self])
-
-    def on_message_received(self, msg: can.Message) -> None:
-        if msg.arbitration_id != self.can_id or msg.is_error_frame:
-            return
-        self.presses += 1
-        with contextlib.suppress(Busy):
-            self.service.start()
-
-    def close(self) -> None:
-        """Stop listening and release the bus (``stop`` is python-can's own listener hook)."""
-        self.notifier.stop()
-        self.bus.shutdown()
+from app.hmi.service import CellService
 
 
 def start_button_listener(settings, service: CellService):
@@ -40,8 +15,11 @@ def start_button_listener(settings, service: CellService):
         from app.hmi.ur_button import URInputButton
 
         return URInputButton(settings.host, settings.input, settings.poll_s, service)
+    import can
+
+    from app.hmi.can_button import ButtonListener
+
     kwargs = {"interface": settings.interface, "channel": settings.channel}
     if settings.bitrate:
         kwargs["bitrate"] = settings.bitrate
-    bus = can.Bus(**kwargs)
-    return ButtonListener(bus, settings.can_id, service)
+    return ButtonListener(can.Bus(**kwargs), settings.can_id, service)

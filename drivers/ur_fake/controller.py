@@ -33,6 +33,7 @@ REALTIME_CMDS = {6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71}
 READY, DONE = 1, 2
 ASYNC_RUNNING_BIT = 1 << 15
 
+DIGITAL_INPUTS = 18  # actual_digital_input_bits: 0-7 standard, 8-15 configurable, 16-17 tool
 FAULTS = ("protective_stop", "estop", "script_stop", "dashboard_mute", "vanish", "freeze")
 _SET_TCP = re.compile(r"set_tcp\(\s*p\[([^\]]*)\]\s*\)")
 
@@ -143,7 +144,8 @@ class Controller:
         self.tcp_script_path = tcp_script_path
         self.installation_tcp = [0.0] * 6  # what the loaded installation sets at each program start
         self.active_tcp = [0.0] * 6
-        self.inputs: dict[str, float | int] = {}
+        self.inputs: dict[str, float | int] = {}  # RTDE input registers
+        self.digital_inputs = 0  # the electrical inputs, set by tests through the control port
         self.out_int = [0, 0, 0]
         self.out_double = [0.0] * 6
         self.executing = False
@@ -283,6 +285,14 @@ class Controller:
         return f"Loading installation: {name}"
 
     # ------------------------------------------------------------------------------- inputs
+    def set_digital_input(self, bit: int, high: bool) -> None:
+        """Drive one digital input (a button wired to the controller); call under the lock."""
+        if not 0 <= bit < DIGITAL_INPUTS:
+            raise ValueError(f"digital input {bit} does not exist (0 … {DIGITAL_INPUTS - 1})")
+        mask = 1 << bit
+        self.digital_inputs = (self.digital_inputs | mask) if high else (self.digital_inputs & ~mask)
+        self.log(f"digital input {bit} {'high' if high else 'low'}")
+
     def _reg(self, kind: str, i: int) -> float:
         return self.inputs.get(f"input_{kind}_register_{i}", 0)
 
@@ -380,7 +390,7 @@ class Controller:
             "robot_mode": ROBOT_MODE_RUNNING, "safety_mode": self.safety_mode, "runtime_state": self.runtime_state,
             "robot_status_bits": self.robot_status_bits(), "safety_status_bits": self.safety_status_bits(),
             "speed_scaling": 1.0, "target_speed_fraction": 1.0, "actual_execution_time": 0.1,
-            "joint_mode": [253] * 6, "actual_digital_input_bits": 0, "actual_digital_output_bits": 0,
+            "joint_mode": [253] * 6, "actual_digital_input_bits": self.digital_inputs, "actual_digital_output_bits": 0,
         }
         for i, v in enumerate(self.out_int):
             out[f"output_int_register_{i}"] = v
@@ -394,4 +404,4 @@ class Controller:
             return {"q_rad": q.tolist(), "moving": self.motion is not None, "runtime_state": self.runtime_state,
                     "safety_mode": self.safety_mode, "active_tcp": self.active_tcp,
                     "installation_tcp": self.installation_tcp, "installation": self.installation,
-                    "counts": dict(self.counts)}
+                    "digital_inputs": self.digital_inputs, "counts": dict(self.counts)}

@@ -1,5 +1,6 @@
 """The fake controller's network side: RTDE (30004), the dashboard (29999), the script port (30003)
-and a small line-based control port (30099) for tests to inject faults and read the state.
+and a small line-based control port (30099) for tests to inject faults, drive the digital inputs and
+read the state.
 
 One thread per connection; all state lives in ``Controller`` under its lock. The RTDE sender pushes
 output packages at the rate each client asked for, without pause (ur_rtde drops a link silent for
@@ -294,7 +295,8 @@ class FakeUR:
 
     # ------------------------------------------------------------------------------- control
     def _control(self, conn: socket.socket) -> None:
-        """Test hooks, one command a line: ``state``, ``fault KIND``, ``fault KIND at_move N``."""
+        """Test hooks, one command a line: ``state``, ``fault KIND``, ``fault KIND at_move N``,
+        ``set_input BIT 0|1`` (a digital input, as a button wired to the controller would drive it)."""
         f = conn.makefile("rw", encoding="utf-8", newline="\n")
         for line in f:
             words = line.split()
@@ -303,6 +305,13 @@ class FakeUR:
             reply: dict = {"ok": True}
             if words[0] == "state":
                 reply = self.ctl.state_report()
+            elif words[0] == "set_input" and len(words) == 3 and words[1].isdigit() and words[2] in ("0", "1"):
+                try:
+                    with self.ctl.lock:
+                        self.ctl.set_digital_input(int(words[1]), words[2] == "1")
+                        reply = {"ok": True, "digital_inputs": self.ctl.digital_inputs}
+                except ValueError as exc:
+                    reply = {"ok": False, "error": str(exc)}
             elif words[0] == "fault" and len(words) >= 2 and words[1] in (*FAULTS, "reset"):
                 if len(words) == 4 and words[2] == "at_move":
                     with self.ctl.lock:
