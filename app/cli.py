@@ -13,7 +13,7 @@ import numpy as np
 from app.capture import read_capture
 from app.errors import InputError, QualityError, TcpcalError
 from app.geometry import MM
-from app.quality import Gates, all_passed, check_result
+from app.quality import Gates, all_passed, check_result, failed_summary
 from app.report import print_solve
 from app.solvers import DEFAULT_METHOD, SOLVERS, get_solver
 from app.solvers.observations import observations_from_capture
@@ -36,25 +36,32 @@ def cli() -> None:
               help="Quality gate on the largest 1-σ TCP component.")
 @click.option("--max-residual-rms-s", type=float, default=Gates.max_residual_rms_s, show_default=True,
               help="Quality gate on the RMS time-of-flight residual.")
-def solve(capture_file: str, method: str, as_json: bool, max_sigma_mm: float, max_residual_rms_s: float) -> None:
+@click.option("--include-holdout", is_flag=True,
+              help="Also fit the samples a calibrate run kept out of its fit (purpose: holdout).")
+def solve(capture_file: str, method: str, as_json: bool, max_sigma_mm: float, max_residual_rms_s: float,
+          include_holdout: bool) -> None:
     """Solve a capture file for the TCP (no robot needed)."""
     capture = read_capture(capture_file)
+    obs = observations_from_capture(capture)
+    if not include_holdout:  # reproduce the run's own fit
+        obs = obs.subset(np.array([i for i, s in enumerate(capture.samples) if s.extra.get("purpose") != "holdout"],
+                                  int))
     try:
-        result = get_solver(method)(observations_from_capture(capture))
+        result = get_solver(method)(obs)
     except InputError as exc:  # the solver cannot use this rig: name the file too
         raise InputError(f"{capture_file}: {exc}") from None
     offset = _emitter_offset_m(capture, capture_file)
     if np.any(offset):  # the solvers find the emitter; the TCP is that plus the tool's offset
         result = replace(result, tcp_m=result.tcp_m + offset)
     gates = Gates(max_sigma_mm=max_sigma_mm, max_residual_rms_s=max_residual_rms_s)
-    checks = check_result(result, gates, len(capture.samples))
+    checks = check_result(result, gates, obs.n_samples)
     if as_json:
         click.echo(json.dumps(result.to_json(), indent=2))
     else:
         print_solve(result, checks)
     if not all_passed(checks):
-        failed = ", ".join(f"{c.name} {c.value:.3g} > {c.limit:.3g}" for c in checks if not c.passed)
-        raise QualityError(f"{capture_file}: solved, but the result failed its quality checks: {failed}")
+        raise QualityError(
+            f"{capture_file}: solved, but the result failed its quality checks: {failed_summary(checks)}")
 
 
 def _emitter_offset_m(capture, source: str) -> np.ndarray:
@@ -106,10 +113,13 @@ def calibrate(config_path: str | None, no_write: bool, json_file: str | None, ca
 def poses(config_path: str | None, as_json: bool) -> None:
     """Preview the pose plan from where the arm is now, without moving anything."""
     from app.config import load_config
+    from app.lock import cell_lock
     from app.report import print_plan
     from app.run import preview_plan
 
-    plan = preview_plan(load_config(config_path))
+    loaded = load_config(config_path)
+    with cell_lock(loaded.config.storage.lock_path):  # it connects to the robot: not while a run has it
+        plan = preview_plan(loaded)
     if as_json:
         click.echo(json.dumps(plan, indent=2))
     else:
@@ -224,8 +234,11 @@ def main(argv: list[str] | None = None) -> None:
     except click.exceptions.Abort:
         click.echo("tcpcal: interrupted", err=True)
         sys.exit(EXIT_INTERRUPTED)
-    except click.ClickException as exc:
-        exc.show()
+    except click.ClickException as exc:  # usage errors too: one line, with where to look
+        hint = ""
+        if isinstance(exc, click.UsageError) and exc.ctx is not None:
+            hint = f" (see {exc.ctx.command_path} --help)"
+        click.echo(f"tcpcal: {exc.format_message()}{hint}", err=True)
         sys.exit(exc.exit_code)
     except Exception as exc:  # a bug, not bad input: still one line unless asked for the traceback
         if os.environ.get("TCPCAL_DEBUG"):

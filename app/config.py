@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import yaml
@@ -19,7 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from app.errors import InputError
 from app.geometry import MM, Pose, pose_from_mm_rpy
-from app.kinematics import KinematicsSpec
+from app.kinematics import KinematicsSpec, build_model
 from app.quality import Gates
 from drivers.registry import rig_class, robot_class
 from drivers.settings import RigSettings, RobotSettings, Vec3
@@ -45,7 +45,7 @@ class ToolSettings(_Section):
 
 
 class PlanSettings(_Section):
-    poses: int | Literal["auto"] = "auto"
+    poses: Annotated[int, Field(ge=3, le=200)] | Literal["auto"] = "auto"
     min_poses: int = Field(default=8, ge=4)
     max_poses: int = Field(default=30, ge=4, le=200)
     target_sigma_mm: float = Field(default=0.1, gt=0)
@@ -56,6 +56,12 @@ class PlanSettings(_Section):
     candidates: int = Field(default=300, ge=20, le=5000)
     replan_after: int = Field(default=6, ge=0)  # re-plan about a provisional TCP after this many samples
     seed: int = 0
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.min_poses > self.max_poses:
+            raise ValueError(f"plan.min_poses ({self.min_poses}) exceeds plan.max_poses ({self.max_poses})")
+        return self
 
 
 class MotionSettings(_Section):
@@ -255,5 +261,13 @@ def load_config(path: str | Path | None = None) -> LoadedConfig:
     except ValidationError as exc:
         raise InputError(format_validation_error(source, exc)) from None
     kin = config.robot.kinematics_spec(source, path.parent)
+    dof = build_model(kin).dof
+    limits = config.robot.joint_limits_deg
+    if limits is not None and len(limits[0]) != dof:
+        raise InputError(f"{source}: robot.joint_limits_deg: has {len(limits[0])} joints, the model has {dof}")
+    for key in ("start_joints_deg", "sim_start_joints_deg"):
+        value = getattr(config.robot, key, None)
+        if value is not None and len(value) != dof:
+            raise InputError(f"{source}: robot.{key}: has {len(value)} joints, the model has {dof}")
     digest = hashlib.sha256(text.encode()).hexdigest()
     return LoadedConfig(config, source, digest, kin, classes["robot"], classes["rig"])

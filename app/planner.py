@@ -15,12 +15,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pinocchio as pin
 from scipy.spatial.transform import Rotation
 
+from app.config import PlanSettings
 from app.geometry import MM, Pose
 from app.ik import solve_ik
 from app.kinematics import ArmModel
@@ -64,6 +65,12 @@ class PlanContext:
     speed_nominal_mps: float = 343.0
     timing_noise_s: float = 1e-6
     bursts: int = 8
+    tcp_offset_m: np.ndarray = field(default_factory=lambda: np.zeros(3))  # TCP minus emitter, flange axes
+
+    @property
+    def tool_points(self) -> np.ndarray:
+        """The emitter and the TCP: both must stay inside the bounds."""
+        return np.vstack([self.emitter_m, self.emitter_m + self.tcp_offset_m])
 
 
 @dataclass
@@ -87,7 +94,7 @@ def locate_poses(ctx: PlanContext) -> list[PlannedPose]:
             q = solve_ik(ctx.arm, target, ctx.q_start)
             if q is None:
                 continue
-            if pose_violation(ctx.arm, q, ctx.limits, ctx.emitter_m, None) is None:
+            if pose_violation(ctx.arm, q, ctx.limits, ctx.tool_points, None) is None:
                 out.append(PlannedPose(q, "locate", np.full(3, np.nan), np.eye(3)))
                 break
     return out
@@ -134,7 +141,7 @@ def reach(ctx: PlanContext, pose: PlannedPose, q_seed: np.ndarray) -> PlannedPos
     if not audible(ctx, pose.tip_rig_m, pose.flange_rig):
         return None
     q = solve_ik(ctx.arm, flange_target(ctx, pose.tip_rig_m, pose.flange_rig), q_seed)
-    if q is None or pose_violation(ctx.arm, q, ctx.limits, ctx.emitter_m, ctx.rig) is not None:
+    if q is None or pose_violation(ctx.arm, q, ctx.limits, ctx.tool_points, ctx.rig) is not None:
         return None
     return replace(pose, q_rad=q)
 
@@ -227,7 +234,7 @@ def order_by_travel(q_start: np.ndarray, poses: list[PlannedPose]) -> list[Plann
     return out
 
 
-def plan_poses(ctx: PlanContext, plan_settings, already: list[PlannedPose] | None = None) -> Plan:
+def plan_poses(ctx: PlanContext, plan_settings: PlanSettings, already: list[PlannedPose] | None = None) -> Plan:
     """The fit and hold-out poses, ordered for short travel, with the predicted TCP σ."""
     rng = np.random.default_rng(plan_settings.seed)
     pool = candidates(ctx, np.radians(plan_settings.max_tilt_deg), plan_settings.height_mm * MM,
@@ -247,7 +254,7 @@ def plan_poses(ctx: PlanContext, plan_settings, already: list[PlannedPose] | Non
     safe = []
     q_prev = ctx.q_start
     for p in ordered:
-        if path_violation(ctx.arm, q_prev, p.q_rad, ctx.limits, ctx.emitter_m, ctx.rig) is None:
+        if path_violation(ctx.arm, q_prev, p.q_rad, ctx.limits, ctx.tool_points, ctx.rig) is None:
             safe.append(p)
             q_prev = p.q_rad
     return Plan(safe, sigma, plan_settings.candidates, len(pool))

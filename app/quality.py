@@ -35,7 +35,9 @@ class GateCheck:
 def check_result(result: SolveResult, gates: Gates, n_samples: int) -> list[GateCheck]:
     """Gates on the solve alone (σ, residuals, rejections); the run adds the hold-out check."""
     checks = []
-    if result.sigma_m is not None:
+    if result.sigma_m is None:  # a method without an uncertainty cannot pass an uncertainty gate
+        checks.append(GateCheck("sigma", None, gates.max_sigma_mm, False, "mm"))
+    else:
         sigma = float(np.max(result.sigma_m) / MM)
         checks.append(GateCheck("sigma", sigma, gates.max_sigma_mm, bool(sigma <= gates.max_sigma_mm), "mm"))
     if result.residual_rms_s is not None:
@@ -50,3 +52,11 @@ def check_result(result: SolveResult, gates: Gates, n_samples: int) -> list[Gate
 
 def all_passed(checks: list[GateCheck]) -> bool:
     return all(c.passed for c in checks)
+
+
+def failed_summary(checks: list[GateCheck]) -> str:
+    """``name value > limit`` for each failed gate, for one-line messages."""
+    return ", ".join(
+        f"{c.name} not estimated" if c.value is None else f"{c.name} {c.value:.3g} > {c.limit:.3g}"
+        for c in checks if not c.passed
+    )

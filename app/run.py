@@ -25,7 +25,7 @@ from app.history import RunRecord, record_run
 from app.kinematics import build_model
 from app.motion_timing import trapezoid_duration
 from app.planner import PlanContext, PlannedPose, locate_poses, plan_poses, replan, rig_from_locate
-from app.quality import GateCheck, all_passed, check_result
+from app.quality import GateCheck, all_passed, check_result, failed_summary
 from app.ranging import burst_median, multilaterate
 from app.safety import SafetyLimits, path_violation
 from app.solvers import get_solver
@@ -36,6 +36,7 @@ from drivers.base import AdapterContext, RigAdapter, RobotAdapter, SimClock, Wal
 EXIT_INTERRUPTED = 130
 SETTLE_POLL_S = 0.02
 READBACK_TOLERANCE_M = 1e-6
+ALREADY_THERE_RAD = 1e-7  # a move this small is not commanded at all
 
 
 class Cancelled(Exception):
@@ -100,6 +101,7 @@ class RunOutcome:
     predicted_sigma_m: np.ndarray | None = None
     kind: str = "calibrate"
     retakes: int = 0  # captures repeated because the joints moved during them
+    skipped: list[dict] = field(default_factory=list)  # moves the safety checks refused, with why
     deviation_mm: float | None = None  # verify: |measured TCP − the controller's TCP|
 
     def to_json(self) -> dict:
@@ -116,6 +118,7 @@ class RunOutcome:
             "holdout_error_mm": self.holdout_errors_mm,
             "kind": self.kind,
             "retakes": self.retakes,
+            "skipped": self.skipped,
         }
         if self.kind == "verify":
             out["deviation_mm"] = self.deviation_mm
@@ -137,13 +140,16 @@ class _Session:
         self.limits = SafetyLimits.from_config(self.cfg)
         clock = SimClock() if self.cfg.robot.type == "mock" else WallClock()
         self.context = AdapterContext(clock=clock, simulation=self.cfg.simulation,
-                                      extras={"config": self.cfg, "kinematics": loaded.kinematics})
+                                      extras={"config": self.cfg, "kinematics": loaded.kinematics},
+                                      cancel=control.cancel)
         self.robot: RobotAdapter = loaded.robot_class(self.cfg.robot, self.context)
         self.context.robot = self.robot
         self.rig: RigAdapter | None = None
         self.arm = build_model(loaded.kinematics, joint_limits_rad=self.cfg.robot.joint_limits_rad())
         self.offset_m = np.asarray(self.cfg.tool.emitter_offset_mm, float) * MM
         self.emitter_m = self.cfg.nominal_tcp_m - self.offset_m
+        self.rig_estimate: Pose | None = None  # the plate's pose once located
+        self.skipped: list[dict] = []  # poses the safety checks refused, with why
         directory = Path(capture_dir or self.cfg.storage.capture_dir)
         stamp = utc_now().replace(":", "").replace("-", "")
         self.capture_path = directory / f"capture-{stamp}-{time.time_ns() % 1_000_000:06d}.json"
@@ -173,19 +179,26 @@ class _Session:
                     dev.close()
 
     # ------------------------------------------------------------------------------------- motion
-    def move(self, q: np.ndarray, tcp_m: np.ndarray, rig: Pose | None) -> bool:
-        """Safety-checked joint move; False (no motion) if the path leaves the bounds."""
+    def tool_points(self, emitter_m: np.ndarray) -> np.ndarray:
+        """The emitter and the TCP in flange axes: both must stay inside the bounds."""
+        return np.vstack([emitter_m, emitter_m + self.offset_m])
+
+    def move(self, q: np.ndarray, emitter_m: np.ndarray, rig: Pose | None, what: str) -> str | None:
+        """Safety-checked joint move; the reason (and no motion) if the path leaves the bounds."""
         self.check_cancel()
         here = self.robot.read_joints().q_rad
-        why = path_violation(self.arm, here, q, self.limits, tcp_m, rig)
+        if np.max(np.abs(q - here)) < ALREADY_THERE_RAD:
+            return None  # nothing to command
+        why = path_violation(self.arm, here, q, self.limits, self.tool_points(emitter_m), rig)
         if why is not None:
-            return False
+            self.skipped.append({"move": what, "reason": why})
+            return why
         clock = self.robot.clock
         t0 = clock.now()
         self.robot.move_joints(q, self.limits.speed_rad_s, self.limits.accel_rad_s2)
         self.timing.motion_s += clock.now() - t0
         self.robot.check()
-        return True
+        return None
 
     def settle(self) -> None:
         """Wait until every joint stays within the tolerance over the settle window."""
@@ -224,7 +237,7 @@ class _Session:
             after = self.robot.read_joints()
             self.timing.capture_s += clock.now() - t0
             reading = cap.joints or before
-            if cap.joints is None and np.max(np.abs(after.q_rad - before.q_rad)) > tol:
+            if np.max(np.abs(after.q_rad - reading.q_rad)) > tol:
                 self.retakes += 1  # the arm moved during the capture: retake
                 continue
             temp = cap.temperature_degc
@@ -267,7 +280,7 @@ class _Session:
         obs = observations_from_capture(cap)
         errors = []
         rig = result.rig_pose
-        scale = result.speed_of_sound_mps / np.mean(obs.speed_nominal_mps)
+        scale = result.speed_scale
         for i, s in enumerate(cap.samples):
             if s.extra.get("purpose") != "holdout":
                 continue
@@ -284,12 +297,14 @@ class _Session:
 def _plan_context(s: _Session, q_start: np.ndarray, rig: Pose, emitter: np.ndarray) -> PlanContext:
     cfg = s.cfg
     axis = np.asarray(cfg.tool.beam_axis, float)
-    speed = 331.5 + 0.607 * 20.0
+    samples = s.writer.capture.samples if s.writer is not None else []
+    temp = samples[0].temperature_degc if samples else 20.0
+    speed = float(_sos(s.loaded).speed(temp))
     return PlanContext(
         arm=s.arm, q_start=q_start, receivers_m=cfg.receivers_m, rig=rig, emitter_m=emitter,
         beam_axis=axis / np.linalg.norm(axis), beam_half_angle_rad=float(np.radians(cfg.rig.beam_half_angle_deg)),
         range_m=(cfg.rig.range_mm[0] * MM, cfg.rig.range_mm[1] * MM), limits=s.limits, speed_nominal_mps=speed,
-        bursts=cfg.rig.bursts,
+        bursts=cfg.rig.bursts, tcp_offset_m=s.offset_m,
     )
 
 
@@ -309,17 +324,17 @@ def _locate_tip(s: _Session, sample: Sample, where: str) -> np.ndarray:
 
 def _locate(s: _Session) -> Pose:
     """Capture at the start pose and after three short translations; estimate the rig pose."""
-    start_flange = s.arm.flange_pose(s.q_start)
     s.progress("locate", 0, 0, "locating the tool over the plate")
     first = s.capture("locate")
     if first is None:
         raise DeviceFault("robot: the arm kept moving during the locate capture")
     s.save(first)
+    start_flange = s.flange_of(first)  # the controller's own kinematics where it has them
     flange_positions = [s.flange_of(first).translation_m]
     tips = [_locate_tip(s, first, "at the start pose")]
     ctx = _plan_context(s, s.q_start, Pose.identity(), s.emitter_m)
     for pose in locate_poses(ctx):
-        if not s.move(pose.q_rad, s.emitter_m, None):
+        if s.move(pose.q_rad, s.emitter_m, None, "locate") is not None:
             continue
         s.settle()
         sample = s.capture("locate")
@@ -355,7 +370,7 @@ def verify(loaded: LoadedConfig, *, tolerance_mm: float | None = None,
 def _execute(loaded, kind, write, method, on_progress, control, capture_dir, tolerance_mm) -> RunOutcome:
     control = control or RunControl()
     started = utc_now()
-    outcome = RunOutcome(exit_code=0, status="ok", message="", kind=kind)
+    outcome = RunOutcome(exit_code=1, status="error", message="the run ended unexpectedly", kind=kind)
     s: _Session | None = None
     try:
         s = _Session(loaded, on_progress, control, capture_dir)
@@ -377,32 +392,33 @@ def _execute(loaded, kind, write, method, on_progress, control, capture_dir, tol
         _run_poses(s, outcome, method, verify_tolerance_mm=tolerance_mm)
         if outcome.exit_code == 0 and kind == "calibrate":
             _write_back(s, outcome, write)
-        _return_to_start(s)
+        _return_to_start(s, outcome)
     except (KeyboardInterrupt, Cancelled):
-        if s is not None:
-            s.stop_robot()  # first, before anything else
-        outcome.exit_code, outcome.status = EXIT_INTERRUPTED, "interrupted"
-        outcome.message = "interrupted: the robot was stopped; the capture file keeps every completed sample"
+        _stop_first(s)  # first, before anything else
+        _set(outcome, EXIT_INTERRUPTED, "interrupted",
+             "interrupted: the robot was stopped; the capture file keeps every completed sample")
     except DeviceFault as exc:
-        if s is not None:
-            s.stop_robot()
-        outcome.exit_code, outcome.status, outcome.message = exc.exit_code, "fault", str(exc)
+        _stop_first(s)
+        if control.cancel.is_set():  # the adapter gave up because the operator aborted
+            _set(outcome, EXIT_INTERRUPTED, "interrupted", f"aborted: the robot was stopped ({exc})")
+        else:
+            _set(outcome, exc.exit_code, "fault", str(exc))
     except DegenerateError as exc:
+        _stop_first(s)
+        _set(outcome, exc.exit_code, "degenerate", str(exc))
         if s is not None:
-            s.stop_robot()
-            _return_to_start_quietly(s)
-        outcome.exit_code, outcome.status, outcome.message = exc.exit_code, "degenerate", str(exc)
+            _return_to_start_quietly(s, outcome)
     except InputError as exc:
-        if s is not None:
-            s.stop_robot()
-        outcome.exit_code, outcome.status, outcome.message = exc.exit_code, "input_error", str(exc)
-    except BaseException:
-        if s is not None:
-            s.stop_robot()
+        _stop_first(s)
+        _set(outcome, exc.exit_code, "input_error", str(exc))
+    except BaseException as exc:
+        _stop_first(s)
+        _set(outcome, 1, "error", f"internal error: {type(exc).__name__}: {exc}")
         raise
     finally:
         if s is not None:
             outcome.retakes = s.retakes
+            outcome.skipped = s.skipped
             _shielded(s.close)
             _record(s, outcome, started)
     return outcome
@@ -437,8 +453,10 @@ def _run_poses(s: _Session, outcome: RunOutcome, method: str, verify_tolerance_m
         plan_settings = cfg.plan.model_copy(update={"poses": n, "min_poses": min(n, cfg.plan.min_poses),
                                                      "holdout_poses": 0, "replan_after": 0})
     rig = _locate(s)
-    if not s.move(s.q_start, s.emitter_m, None):
-        raise DeviceFault("robot: cannot return to the start pose within the safety bounds")
+    s.rig_estimate = rig
+    why = s.move(s.q_start, s.emitter_m, rig, "back to the start after locating")
+    if why is not None:
+        raise DegenerateError(f"locate: cannot return to the start pose within the safety bounds: {why}")
     t0 = time.perf_counter()
     ctx = _plan_context(s, s.q_start, rig, s.emitter_m)
     plan = plan_poses(ctx, plan_settings)
@@ -459,7 +477,7 @@ def _run_poses(s: _Session, outcome: RunOutcome, method: str, verify_tolerance_m
         i += 1
         s.progress("move", i, len(poses), f"pose {i} of {len(poses)}")
         t_pose = s.robot.clock.now()
-        if not s.move(pose.q_rad, emitter, rig):
+        if s.move(pose.q_rad, emitter, rig, f"pose {i} ({pose.purpose})") is not None:
             continue
         s.progress("settle", i, len(poses))
         s.settle()
@@ -478,6 +496,7 @@ def _run_poses(s: _Session, outcome: RunOutcome, method: str, verify_tolerance_m
                 continue
             t0 = time.perf_counter()
             emitter, rig = provisional.tcp_m, provisional.rig_pose
+            s.rig_estimate = rig
             rest = replan(_plan_context(s, s.q_start, rig, emitter), poses[i:])
             poses = poses[:i] + rest
             s.timing.compute_s += time.perf_counter() - t0
@@ -500,18 +519,20 @@ def _run_poses(s: _Session, outcome: RunOutcome, method: str, verify_tolerance_m
     if verify_tolerance_mm is not None:
         dev = outcome.deviation_mm
         if not all_passed([c for c in checks if c.name != "deviation"]):
-            failed = ", ".join(f"{c.name} {c.value:.3g} > {c.limit:.3g}" for c in checks if not c.passed)
             outcome.exit_code, outcome.status = 4, "gates_failed"
-            outcome.message = f"verify: inconclusive, the few poses failed their quality checks ({failed})"
+            outcome.message = ("verify: inconclusive, the few poses failed their quality checks "
+                               f"({failed_summary(checks)})")
         elif dev > verify_tolerance_mm:
             outcome.exit_code, outcome.status = 4, "drifted"
             outcome.message = f"verify: the TCP moved {dev:.3f} mm, beyond the {verify_tolerance_mm:g} mm tolerance"
         else:
+            outcome.exit_code, outcome.status = 0, "ok"
             outcome.message = f"verify: the TCP is within {verify_tolerance_mm:g} mm (measured {dev:.3f} mm)"
     elif not all_passed(checks):
-        failed = ", ".join(f"{c.name} {c.value:.3g} > {c.limit:.3g}" for c in checks if not c.passed)
         outcome.exit_code, outcome.status = 4, "gates_failed"
-        outcome.message = f"the result failed its quality checks ({failed}); nothing was written"
+        outcome.message = f"the result failed its quality checks ({failed_summary(checks)}); nothing was written"
+    else:
+        outcome.exit_code, outcome.status, outcome.message = 0, "ok", "the result passed every quality gate"
 
 
 def _write_back(s: _Session, outcome: RunOutcome, write: bool) -> None:
@@ -521,29 +542,50 @@ def _write_back(s: _Session, outcome: RunOutcome, write: bool) -> None:
     if s.control.confirm_write is not None and not s.control.confirm_write(outcome):
         outcome.message = "not written: the operator rejected the result"
         return
+    s.check_cancel()  # an Abort that raced the operator's Accept wins: nothing is written
     previous = s.robot.read_tcp()
     new = Pose(previous.rotation, outcome.result.tcp_m)
     back = s.robot.write_tcp(new)
+    if back is None:
+        outcome.message = f"not written: {s.robot.describe_write()}"
+        return
     if np.max(np.abs(back.translation_m - new.translation_m)) > READBACK_TOLERANCE_M:
         raise DeviceFault(
             f"robot: TCP read back as {np.round(back.translation_m / MM, 4).tolist()} mm, "
-            f"not the {np.round(new.translation_m / MM, 4).tolist()} mm written"
+            f"not the {np.round(new.translation_m / MM, 4).tolist()} mm written (the controller may hold either)"
         )
     outcome.written = True
     outcome.message = f"TCP written: {s.robot.describe_write()}"
 
 
-def _return_to_start(s: _Session) -> None:
+def _return_to_start(s: _Session, outcome: RunOutcome) -> None:
     s.progress("return", 0, 0, "returning to the start pose")
-    s.move(s.q_start, s.emitter_m, None)
+    why = s.move(s.q_start, s.emitter_m, s.rig_estimate, "back to the start pose")
+    if why is not None:
+        outcome.message += f"; the return to the start pose was refused ({why}): the arm stays where it is"
 
 
-def _return_to_start_quietly(s: _Session) -> None:
+def _return_to_start_quietly(s: _Session, outcome: RunOutcome) -> None:
+    """After a degenerate plan: go back if it is safe; any fault or abort on the way stops the robot."""
     try:
         if s.q_start is not None:
-            _return_to_start(s)
-    except TcpcalError:
-        s.stop_robot()
+            _return_to_start(s, outcome)
+    except (KeyboardInterrupt, Cancelled):
+        _stop_first(s)
+        _set(outcome, EXIT_INTERRUPTED, "interrupted", "interrupted on the way back: the robot was stopped")
+    except TcpcalError as exc:
+        _stop_first(s)
+        outcome.message += f"; the return to the start pose failed: {exc}"
+
+
+def _stop_first(s: _Session | None) -> None:
+    """Stop the robot, with no second Ctrl-C able to cut the stop short."""
+    if s is not None:
+        _shielded(s.stop_robot)
+
+
+def _set(outcome: RunOutcome, code: int, status: str, message: str) -> None:
+    outcome.exit_code, outcome.status, outcome.message = code, status, message
 
 
 def _record(s: _Session, outcome: RunOutcome, started: str) -> None:

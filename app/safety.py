@@ -1,7 +1,7 @@
 """Motion bounds: every target and every joint-interpolated path is checked before the arm moves.
 
-The envelope is a base-frame box that the flange and the tool tip must stay within; the plate
-clearance keeps both above the receivers. Speeds and accelerations are the configured motion values,
+The envelope is a base-frame box that the flange, the emitter and the tool tip must stay within; the
+plate clearance keeps them above the receivers. Speeds and accelerations are the configured motion values,
 never above the safety caps (the config refuses a motion section above them).
 """
 
@@ -14,7 +14,8 @@ import numpy as np
 from app.geometry import MM, Pose
 from app.kinematics import ArmModel
 
-PATH_CHECK_STEPS = 24
+PATH_CHECK_STEPS = 24  # at least this many checks per move
+MAX_STEP_RAD = np.radians(1.0)  # and at most 1° of joint travel between two checks
 
 
 @dataclass(frozen=True)
@@ -38,29 +39,45 @@ class SafetyLimits:
         )
 
 
-def pose_violation(arm: ArmModel, q: np.ndarray, limits: SafetyLimits, tcp_m: np.ndarray,
+def pose_violation(arm: ArmModel, q: np.ndarray, limits: SafetyLimits, tool_points_m: np.ndarray,
                    rig: Pose | None) -> str | None:
-    """Why the arm may not be at ``q`` (joint limits, envelope, plate clearance), or None."""
-    if np.any(q < arm.lower_limits_rad) or np.any(q > arm.upper_limits_rad):
+    """Why the arm may not be at ``q`` (joint limits, envelope, plate clearance), or None.
+
+    ``tool_points_m`` are points on the tool in flange axes (the emitter and the TCP), one per row; each
+    must stay inside the envelope and above the plate, as must the flange. Anything not finite is refused:
+    a NaN would pass every comparison.
+    """
+    q = np.asarray(q, float)
+    tools = np.atleast_2d(np.asarray(tool_points_m, float))
+    if not np.all(np.isfinite(q)) or not np.all(np.isfinite(tools)):
+        return "the target or the tool is not a finite value"
+    if not np.all((q >= arm.lower_limits_rad) & (q <= arm.upper_limits_rad)):
         return "outside the joint limits"
     flange = arm.flange_pose(q)
-    points = {"flange": flange.translation_m, "tool tip": flange.rotation @ tcp_m + flange.translation_m}
+    points = {"flange": flange.translation_m}
+    for k, tool in enumerate(tools):
+        points["tool tip" if k == len(tools) - 1 else "emitter"] = flange.rotation @ tool + flange.translation_m
     for name, p in points.items():
-        if np.any(p < limits.envelope_min_m) or np.any(p > limits.envelope_max_m):
+        if not np.all((p >= limits.envelope_min_m) & (p <= limits.envelope_max_m)):
             return f"the {name} at {np.round(p / MM, 1).tolist()} mm leaves the safety envelope"
     if rig is not None:
+        if not (np.all(np.isfinite(rig.rotation)) and np.all(np.isfinite(rig.translation_m))):
+            return "the plate's pose is not a finite value"
         for name, p in points.items():
             height = (rig.inverse().apply(p))[2]
-            if height < limits.clearance_m:
+            if not height >= limits.clearance_m:
                 return f"the {name} comes {height / MM:.0f} mm above the plate, under the clearance"
     return None
 
 
-def path_violation(arm: ArmModel, q_from: np.ndarray, q_to: np.ndarray, limits: SafetyLimits, tcp_m: np.ndarray,
-                   rig: Pose | None) -> str | None:
-    """Check the joint-interpolated path (what moveJ does) at evenly spaced points."""
-    for s in np.linspace(0.0, 1.0, PATH_CHECK_STEPS + 1)[1:]:
-        why = pose_violation(arm, q_from + s * (q_to - q_from), limits, tcp_m, rig)
+def path_violation(arm: ArmModel, q_from: np.ndarray, q_to: np.ndarray, limits: SafetyLimits,
+                   tool_points_m: np.ndarray, rig: Pose | None) -> str | None:
+    """Check the joint-interpolated path (what moveJ does) at most ``MAX_STEP_RAD`` of joint travel apart."""
+    q_from, q_to = np.asarray(q_from, float), np.asarray(q_to, float)
+    travel = float(np.max(np.abs(q_to - q_from))) if np.all(np.isfinite(q_to - q_from)) else 0.0
+    steps = max(PATH_CHECK_STEPS, int(np.ceil(travel / MAX_STEP_RAD)))
+    for s in np.linspace(0.0, 1.0, steps + 1)[1:]:
+        why = pose_violation(arm, q_from + s * (q_to - q_from), limits, tool_points_m, rig)
         if why is not None:
             return f"on the way ({s:.0%}): {why}"
     return None

@@ -88,6 +88,9 @@ class AdapterContext:
     robot: RobotAdapter | None = None
     simulation: Any = None  # app.config.Simulation for simulated devices
     extras: dict = field(default_factory=dict)
+    #: set when the operator aborts (Ctrl-C, the screen's Abort): every wait loop in an adapter checks it
+    #: and gives up at once (raise DeviceFault; the run reports the abort as such)
+    cancel: threading.Event = field(default_factory=threading.Event)
 
 
 class RobotAdapter(ABC):
@@ -123,8 +126,8 @@ class RobotAdapter(ABC):
     def read_tcp(self) -> Pose: ...
 
     @abstractmethod
-    def write_tcp(self, tcp: Pose) -> Pose:
-        """Write the TCP offset; return what the controller reads back."""
+    def write_tcp(self, tcp: Pose) -> Pose | None:
+        """Write the TCP offset; return what the controller reads back, or None if this cell writes nothing."""
 
     @abstractmethod
     def close(self) -> None: ...

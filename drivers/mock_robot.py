@@ -13,7 +13,7 @@ import threading
 import numpy as np
 from pydantic import Field
 
-from app.errors import DeviceFault
+from app.errors import DeviceFault, InputError
 from app.geometry import MM, Pose
 from app.kinematics import build_model
 from app.motion_timing import trapezoid_duration
@@ -28,6 +28,7 @@ class MockRobotSettings(RobotSettings):
     ring_time_constant_s: float = Field(default=0.06, gt=0)
     fault_at_move: int | None = None  # raise a device fault on this move (1-based), for tests
     hang_at_move: int | None = None  # block forever on this move (a crash test kills the process)
+    event_log: str | None = None  # append what the controller was told (connect, move, stop, ...) to this file
 
 
 class MockRobot(RobotAdapter):
@@ -39,7 +40,7 @@ class MockRobot(RobotAdapter):
         self.arm = build_model(settings.kinematics_spec(), joint_limits_rad=settings.joint_limits_rad())
         q0 = np.radians(np.asarray(settings.start_joints_deg, float))
         if len(q0) != self.arm.dof:
-            raise DeviceFault(f"mock robot: start_joints_deg has {len(q0)} joints, the model has {self.arm.dof}")
+            raise InputError(f"robot.start_joints_deg: has {len(q0)} joints, the model has {self.arm.dof}")
         self._q = q0
         self._arrived_at = -1e9
         self._tcp = Pose(np.eye(3), np.asarray(settings.initial_tcp_mm, float) * MM)
@@ -51,8 +52,15 @@ class MockRobot(RobotAdapter):
     def clock(self) -> Clock:
         return self._clock
 
+    def _log(self, event: str) -> None:
+        """The controller's side of the story, for tests that check what was commanded and in what order."""
+        if self.settings.event_log:
+            with open(self.settings.event_log, "a", encoding="utf-8") as f:
+                f.write(event + "\n")
+
     def connect(self) -> None:
         self._connected = True
+        self._log("connect")
 
     def _ring(self, t: float) -> np.ndarray:
         age = t - self._arrived_at
@@ -68,6 +76,7 @@ class MockRobot(RobotAdapter):
     def move_joints(self, q_rad: np.ndarray, speed_rad_s: float, accel_rad_s2: float) -> None:
         self._require()
         self._moves += 1
+        self._log(f"move {self._moves} speed_rad_s={speed_rad_s:.9g} accel_rad_s2={accel_rad_s2:.9g}")
         if self.settings.fault_at_move == self._moves:
             raise DeviceFault(f"mock robot: protective stop during move {self._moves} (injected)")
         if self.settings.hang_at_move == self._moves:
@@ -91,6 +100,7 @@ class MockRobot(RobotAdapter):
 
     def stop(self) -> None:
         self._stopped = True
+        self._log("stop")
 
     def read_tcp(self) -> Pose:
         return self._tcp
@@ -98,10 +108,12 @@ class MockRobot(RobotAdapter):
     def write_tcp(self, tcp: Pose) -> Pose:
         self._require()
         self._tcp = tcp
+        self._log("write_tcp " + " ".join(f"{v:.6f}" for v in tcp.translation_m / MM))
         return self._tcp
 
     def close(self) -> None:
         self._connected = False
+        self._log("close")
 
     def _require(self) -> None:
         if not self._connected:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from drivers.base import AdapterSettings
 
@@ -21,6 +21,17 @@ class RobotSettings(AdapterSettings):
     model: str = "ur5e"  # built-in kinematics (app.kinematics.NAMED_MODELS) used for planning and FK
     kinematics: dict | None = None  # a capture-format kinematics object, instead of ``model``
     joint_limits_deg: tuple[list[float], list[float]] | None = None  # (lower, upper) per joint
+
+    @field_validator("joint_limits_deg")
+    @classmethod
+    def _limits_pairwise(cls, v):
+        if v is not None:
+            lo, hi = v
+            if len(lo) != len(hi):
+                raise ValueError(f"lower has {len(lo)} joints but upper has {len(hi)}")
+            if any(a >= b for a, b in zip(lo, hi, strict=True)):
+                raise ValueError("each lower limit must be below its upper limit")
+        return v
 
     def kinematics_spec(self, source: str | None = None, base_dir=None):
         """The arm's geometry: the ``kinematics`` object if given, else the built-in ``model``."""
@@ -43,6 +54,12 @@ class TemperatureSensor(_Section):
     source: Literal["rig", "fixed"] = "rig"
     fixed_degc: float | None = Field(default=None, ge=-40, le=85)
     accuracy_degc: float = Field(default=0.5, gt=0, le=10)
+
+    @model_validator(mode="after")
+    def _fixed_needs_value(self):
+        if self.source == "fixed" and self.fixed_degc is None:
+            raise ValueError("source: fixed needs fixed_degc")
+        return self
 
 
 class SpeedOfSoundSettings(_Section):

@@ -73,30 +73,37 @@ def test_gates_block_the_write_on_bad_data(make_config):
     assert runs[-1].status == "gates_failed" and not runs[-1].written
 
 
-def test_device_fault_stops_saves_and_exits_5(make_config, cli):
-    path = make_config({"robot": {"fault_at_move": 9}})
+def test_device_fault_stops_first_saves_and_exits_5(make_config, cli, tmp_path):
+    log = tmp_path / "robot.log"
+    path = make_config({"robot": {"fault_at_move": 9, "event_log": str(log)}})
     proc = cli("calibrate", "--config", str(path))
     assert proc.returncode == 5
     assert "protective stop" in proc.stderr and "Traceback" not in proc.stderr
+    events = log.read_text().splitlines()
+    failed = next(i for i, e in enumerate(events) if e.startswith("move 9 "))
+    assert events[failed + 1:] == ["stop", "close"]  # the stop comes first, and nothing moves after it
     runs = list_runs(load_config(path).config.storage.history_db)
     assert runs[-1].status == "fault"
     cap = read_capture(runs[-1].capture_file)
     assert len(cap.samples) >= 5  # locate samples and the fit poses before the fault
 
 
-def test_abort_from_the_screen_stops_like_ctrl_c(make_config):
+def test_abort_from_the_screen_stops_like_ctrl_c(make_config, tmp_path):
+    log = tmp_path / "robot.log"
     control = RunControl()
-    seen = []
 
     def on_progress(p):
-        seen.append(p.step)
         if p.step == "capture" and p.pose == 3:
-            control.cancel.set()
+            control.abort()  # what the screen's Abort does, from any thread
 
-    out = calibrate(load_config(make_config()), on_progress=on_progress, control=control)
+    out = calibrate(load_config(make_config({"robot": {"event_log": str(log)}})), on_progress=on_progress,
+                    control=control)
     assert out.exit_code == 130 and out.status == "interrupted"
     assert not out.written
     assert len(read_capture(out.capture_file).samples) >= 4
+    events = log.read_text().splitlines()
+    first_stop = events.index("stop")
+    assert not any(e.startswith(("move", "write_tcp")) for e in events[first_stop:])
 
 
 def _wait_for_samples(path_glob, n: int, proc, timeout: float = 30.0):
@@ -152,8 +159,9 @@ def test_history_lists_runs_with_drift(make_config, cli):
     assert cli("history", "--config", str(bumped)).returncode == 0
 
 
-def test_poses_preview_moves_nothing_and_plans_safely(make_config, cli):
-    path = make_config()
+def test_poses_preview_moves_nothing_and_plans_safely(make_config, cli, tmp_path):
+    log = tmp_path / "robot.log"
+    path = make_config({"robot": {"event_log": str(log)}})
     proc = cli("poses", "--config", str(path), "--json")
     assert proc.returncode == 0, proc.stderr
     plan = json.loads(proc.stdout)
@@ -164,7 +172,9 @@ def test_poses_preview_moves_nothing_and_plans_safely(make_config, cli):
     assert sum(p["purpose"] == "holdout" for p in plan["poses"]) == cfg.plan.holdout_poses
     assert max(p["tilt_deg"] for p in plan["poses"]) <= cfg.plan.max_tilt_deg + 1e-6
     assert max(plan["predicted_sigma_mm"]) <= cfg.plan.target_sigma_mm or len(fit) == cfg.plan.max_poses
-    assert not list((path.parent / "runs").glob("*"))  # no capture: nothing ran
+    assert not list((path.parent / "runs").glob("capture-*.json"))  # no capture: nothing ran
+    events = log.read_text().split()
+    assert "connect" in events and not any(e.startswith("move") for e in events)  # nothing was moved
 
 
 def test_a_capture_whose_joints_moved_is_retaken(make_config):
@@ -195,4 +205,28 @@ def test_a_poor_nominal_tcp_is_corrected_by_replanning(make_config):
 @pytest.mark.filterwarnings("error")
 def test_a_receiver_silent_in_a_holdout_pose_prints_no_warning(make_config):
     path = make_config({"simulation": {"seed": 5}, "plan": {"seed": 5}})  # seed 5 drops a whole receiver there
+    out = calibrate(load_config(path))
+    assert out.exit_code == 0
+    holdouts = [s for s in read_capture(out.capture_file).samples if s.extra["purpose"] == "holdout"]
+    assert any(np.all(np.isnan(s.tof_s), axis=0).any() for s in holdouts)  # the case this test is about
+
+
+def test_motion_uses_the_configured_speed_and_acceleration(make_config, tmp_path):
+    log = tmp_path / "robot.log"
+    path = make_config({"robot": {"event_log": str(log)}, "motion": {"joint_speed_deg_s": 30,
+                                                                     "joint_accel_deg_s2": 70}})
     assert calibrate(load_config(path)).exit_code == 0
+    moves = [e for e in log.read_text().splitlines() if e.startswith("move")]
+    assert len(moves) > 10
+    want = f"speed_rad_s={np.radians(30):.9g} accel_rad_s2={np.radians(70):.9g}"
+    assert all(m.endswith(want) for m in moves)
+
+
+def test_an_envelope_with_no_room_to_move_is_never_left(make_config, tmp_path):
+    log = tmp_path / "robot.log"
+    # a box 40 mm wide around the start flange and tip: every 40 mm locate move would leave it
+    path = make_config({"robot": {"event_log": str(log)},
+                        "safety": {"envelope_min_mm": [-470, -150, 330], "envelope_max_mm": [-430, -110, 550]}})
+    out = calibrate(load_config(path))
+    assert out.exit_code == 3 and "locate" in out.message, out.message
+    assert not any(e.startswith("move") for e in log.read_text().splitlines())

@@ -75,9 +75,10 @@ def test_json_is_the_spec_solve_output(good: Path, capsys) -> None:
 def test_paper_json_omits_what_it_does_not_estimate(tmp_path: Path, capsys) -> None:
     path = tmp_path / "plate.json"
     write_capture(capture(ideal_truth(tof_noise_s=1e-7), n=6), path)
-    code, out, _ = run(["solve", str(path), "--method", "paper", "--json"], capsys)
+    code, out, err = run(["solve", str(path), "--method", "paper", "--json"], capsys)
     doc = json.loads(out)
-    assert code == 0
+    assert code == 4  # solved, but with no uncertainty it cannot pass the σ gate
+    assert "sigma not estimated" in _one_line(err)
     assert list(doc) == ["tcp_mm", "method", "samples_used", "samples_rejected", "residual_rms_s", "rig_pose"]
     np.testing.assert_allclose(doc["tcp_mm"], [50.0, 0.0, 200.0], atol=0.2)
 
@@ -177,7 +178,10 @@ def test_missing_echoes_do_not_print_warnings(tmp_path: Path, capsys) -> None:
     for method in ("paper", "bundle"):
         argv = ["solve", str(tmp_path / "dead.json"), "--method", method, "--json", "--max-sigma-mm", "5"]
         code, out, err = run(argv, capsys)
-        assert code == 0 and err == ""
+        if method == "paper":  # no σ: the uncertainty gate fails, and that one line is all stderr says
+            assert code == 4 and "Warning" not in err and "sigma not estimated" in _one_line(err)
+        else:
+            assert code == 0 and err == ""
         assert json.loads(out)["samples_rejected"] == ([2] if method == "paper" else [])
 
 

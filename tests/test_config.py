@@ -43,6 +43,13 @@ CASES = [
     ({"plan": {"poses": "many"}}, "plan.poses", ""),
     ({"gates": {"max_sigma_mm": -1}}, "gates.max_sigma_mm", "greater than 0"),
     ({"tool": None}, "tool", "missing"),
+    ({"robot": {"joint_limits_deg": [[-1, -1], [1, 1, 1]]}}, "robot.joint_limits_deg", "lower has 2 joints"),
+    ({"robot": {"joint_limits_deg": [[0] * 6, [0] * 6]}}, "robot.joint_limits_deg", "below its upper"),
+    ({"robot": {"joint_limits_deg": [[-1] * 5, [1] * 5]}}, "robot.joint_limits_deg", "the model has 6"),
+    ({"robot": {"start_joints_deg": [0, -90, 90]}}, "robot.start_joints_deg", "has 3 joints, the model has 6"),
+    ({"rig": {"temperature": {"source": "fixed"}}}, "rig.temperature", "needs fixed_degc"),
+    ({"plan": {"poses": 0}}, "plan.poses", ""),
+    ({"plan": {"min_poses": 20, "max_poses": 10}}, "plan.min_poses (20) exceeds plan.max_poses (10)", ""),
 ]
 
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import threading
-
 import can
 import numpy as np
 import pytest
@@ -15,34 +13,37 @@ from app.hmi.server import check_bind, create_app
 from app.hmi.service import CellService
 from app.lock import CellBusy, cell_lock
 
+HEADERS = {"X-Tcpcal-Request": "1"}  # what the page sends with every POST
 
-def _wait_state(client, want: set[str], timeout: float = 30.0) -> dict:
-    """Poll the API the way the page does, until the state is one of ``want``."""
-    done = threading.Event()
-    state: dict = {}
-    for _ in range(int(timeout / 0.02)):
-        state = client.get("/api/state").get_json()
-        if state["state"] in want:
-            return state
-        done.wait(0.02)
-    raise AssertionError(f"state stayed {state.get('state')}")
+
+def _wait_state(service: CellService, client, want: set[str], timeout: float = 30.0) -> dict:
+    """Wait for the service to reach a state, then read it through the API as the page does."""
+    reached = service.wait_for(want, timeout)["state"]
+    assert reached in want, f"state stayed {reached}"
+    state = client.get("/api/state").get_json()
+    assert state["state"] == reached
+    return state
+
+
+def _post(client, path: str):
+    return client.post(path, headers=HEADERS)
 
 
 @pytest.fixture
-def service(make_config):
-    return CellService(load_config(make_config()))
+def service(make_config, tmp_path):
+    return CellService(load_config(make_config({"robot": {"event_log": str(tmp_path / "robot.log")}})))
 
 
 def test_calibrate_accept_writes_and_second_press_is_refused(service):
     client = create_app(service).test_client()
     assert client.get("/api/state").get_json()["state"] == "idle"
-    assert client.post("/api/calibrate").status_code == 202
-    refused = client.post("/api/calibrate")
+    assert _post(client, "/api/calibrate").status_code == 202
+    refused = _post(client, "/api/calibrate")
     assert refused.status_code == 409 and "already running" in refused.get_json()["error"]
-    state = _wait_state(client, {"awaiting_decision", "done"})
+    state = _wait_state(service, client, {"awaiting_decision", "done"})
     assert state["state"] == "awaiting_decision"  # gates passed: the operator decides
-    assert client.post("/api/accept").status_code == 200
-    state = _wait_state(client, {"done"})
+    assert _post(client, "/api/accept").status_code == 200
+    state = _wait_state(service, client, {"done"})
     out = state["outcome"]
     assert out["written"] is True and out["exit_code"] == 0
     truth = np.asarray(service.loaded.config.simulation.true_tcp_mm)
@@ -50,26 +51,37 @@ def test_calibrate_accept_writes_and_second_press_is_refused(service):
     assert len(out["residuals_us"]) == out["result"]["samples_used"]  # one bar per fitted sample
     history = client.get("/api/history").get_json()
     assert history[-1]["written"] is True
-    assert client.post("/api/accept").status_code == 409  # nothing waiting any more
+    assert _post(client, "/api/accept").status_code == 409  # nothing waiting any more
 
 
 def test_reject_does_not_write(service):
     client = create_app(service).test_client()
-    client.post("/api/calibrate")
-    _wait_state(client, {"awaiting_decision"})
-    client.post("/api/reject")
-    out = _wait_state(client, {"done"})["outcome"]
+    _post(client, "/api/calibrate")
+    _wait_state(service, client, {"awaiting_decision"})
+    _post(client, "/api/reject")
+    out = _wait_state(service, client, {"done"})["outcome"]
     assert out["written"] is False and "rejected" in out["message"]
 
 
-def test_abort_stops_the_robot_and_ends_the_run(make_config):
-    service = CellService(load_config(make_config()))
+def test_abort_stops_the_robot_and_ends_the_run(service, tmp_path):
     client = create_app(service).test_client()
-    client.post("/api/calibrate")
-    _wait_state(client, {"awaiting_decision"})
-    assert client.post("/api/abort").get_json()["aborted"] is True
-    out = _wait_state(client, {"done"})["outcome"]
+    _post(client, "/api/calibrate")
+    _wait_state(service, client, {"awaiting_decision"})
+    assert _post(client, "/api/abort").get_json()["aborted"] is True
+    out = _wait_state(service, client, {"done"})["outcome"]
     assert out["written"] is False
+    assert out["exit_code"] == 130 and out["status"] == "interrupted"
+    events = (tmp_path / "robot.log").read_text().splitlines()
+    assert "stop" in events and not any(e.startswith("write_tcp") for e in events)
+    after_stop = events[events.index("stop") + 1:]
+    assert not any(e.startswith("move") for e in after_stop)  # no return to start after an Abort
+
+
+def test_posts_without_the_page_header_are_refused(service):
+    client = create_app(service).test_client()
+    refused = client.post("/api/calibrate")  # what another site's form or fetch could send
+    assert refused.status_code == 403 and "X-Tcpcal-Request" in refused.get_json()["error"]
+    assert service.state()["state"] == "idle"
 
 
 def test_token_is_required_off_loopback(service):
@@ -82,6 +94,7 @@ def test_token_is_required_off_loopback(service):
     assert client.get("/api/state").status_code == 401
     assert client.get("/api/state", headers={"Authorization": "Bearer wrong"}).status_code == 401
     assert client.get("/api/state", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+    assert client.post("/api/abort", headers={**HEADERS, "Authorization": "Bearer s3cret"}).status_code == 200
 
 
 def test_page_has_no_external_assets(service):
@@ -106,13 +119,9 @@ def test_can_frame_presses_the_button(make_config):
     try:
         bus.send(can.Message(arbitration_id=0x123, data=[1], is_extended_id=False))  # someone else's frame
         bus.send(can.Message(arbitration_id=0x7E0, data=[1], is_extended_id=False))
-        for _ in range(500):
-            if listener.presses:
-                break
-            threading.Event().wait(0.01)
+        assert service.wait_for({"running", "awaiting_decision", "done"}, 30)["run"] == 1
+        assert service.wait_for({"done"}, 30)["state"] == "done"
         assert listener.presses == 1
-        assert service.wait(30)
-        assert service.state()["state"] == "done"
     finally:
         listener.close()
         bus.shutdown()

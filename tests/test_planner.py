@@ -37,8 +37,8 @@ def test_plan_rotates_about_two_axes_within_every_bound(cell):
     assert spread[2] > np.radians(5)  # a second, non-parallel rotation axis, not a thin one
     q_prev = ctx.q_start
     for p in plan.poses:
-        assert pose_violation(ctx.arm, p.q_rad, ctx.limits, ctx.emitter_m, ctx.rig) is None
-        assert path_violation(ctx.arm, q_prev, p.q_rad, ctx.limits, ctx.emitter_m, ctx.rig) is None
+        assert pose_violation(ctx.arm, p.q_rad, ctx.limits, ctx.tool_points, ctx.rig) is None
+        assert path_violation(ctx.arm, q_prev, p.q_rad, ctx.limits, ctx.tool_points, ctx.rig) is None
         flange = ctx.arm.flange_pose(p.q_rad)
         tip_rig = ctx.rig.inverse().apply(flange.rotation @ ctx.emitter_m + flange.translation_m)
         assert np.allclose(tip_rig, p.tip_rig_m, atol=1e-5)  # IK put the tip where it was planned
@@ -80,7 +80,7 @@ def test_safety_refuses_targets_and_paths_outside_the_envelope(cell):
     _, ctx = cell
     limits = ctx.limits
     q = ctx.q_start.copy()
-    assert pose_violation(ctx.arm, q, limits, ctx.emitter_m, ctx.rig) is None
+    assert pose_violation(ctx.arm, q, limits, ctx.tool_points, ctx.rig) is None
     high = SafetyLimits(limits.envelope_min_m, np.array([0.0, 0.5, 0.3]), limits.speed_rad_s, limits.accel_rad_s2,
                         limits.clearance_m)
     assert "safety envelope" in pose_violation(ctx.arm, q, high, ctx.emitter_m, None)

@@ -38,7 +38,8 @@ def test_a_0_05_mm_change_is_not_flagged(make_config, cli, seed):
     path = _cell(make_config, [1.5, -2.05, 182.0], seed)
     proc = cli("verify", "--config", str(path))
     assert proc.returncode == 0, proc.stderr
-    assert "deviation_mm:" in proc.stdout
+    dev = float(proc.stdout.split("deviation_mm:")[1].split()[0])
+    assert dev < 0.5  # the tolerance; the true change is 0.05 mm
 
 
 def test_recalibrate_when_beyond_tolerance(make_config, cli):

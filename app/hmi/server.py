@@ -15,6 +15,8 @@ from flask import Flask, Response, jsonify, request
 from app.errors import InputError
 from app.hmi.service import Busy, CellService
 
+REQUEST_HEADER = "X-Tcpcal-Request"
+
 
 def is_loopback(host: str) -> bool:
     if host == "localhost":
@@ -31,6 +33,9 @@ def create_app(service: CellService, token: str | None = None) -> Flask:
 
     @app.before_request
     def _auth():
+        if request.method == "POST" and request.headers.get(REQUEST_HEADER) != "1":
+            # a plain cross-site form or fetch cannot set this header: no other page can move the robot
+            return jsonify(error=f"POST requests need the header {REQUEST_HEADER}: 1"), 403
         if token is None or request.path == "/":
             return None
         sent = request.headers.get("Authorization", "").removeprefix("Bearer ").strip()

@@ -307,6 +307,7 @@ def solve(obs: Observations, options: BundleOptions | None = None) -> SolveResul
         residual_rms_s=float(np.sqrt(ss / max(n_in, 1))),
         rig_pose=Pose(pin.exp3(x[6:9]), x[3:6].copy()),
         speed_of_sound_mps=float(x[9] * np.mean(obs.speed_nominal_mps[used])),
+        speed_scale=float(x[9]),
         receiver_latency_s=x[10:].copy(),
         held_fixed=held,
         outliers=outliers,

@@ -30,6 +30,7 @@ class SolveResult:
     residual_rms_s: float | None = None
     rig_pose: Pose | None = None
     speed_of_sound_mps: float | None = None
+    speed_scale: float | None = None  # estimated speed over the temperature law's (1 when held)
     receiver_latency_s: np.ndarray | None = None
     held_fixed: dict[str, str] = field(default_factory=dict)  # parameter group → why
     outliers: list[Outlier] = field(default_factory=list)
