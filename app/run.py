@@ -394,6 +394,7 @@ def _execute(loaded, kind, write, method, on_progress, control, capture_dir, tol
             _write_back(s, outcome, write)
         _return_to_start(s, outcome)
     except (KeyboardInterrupt, Cancelled):
+        control.cancel.set()  # adapters' own wait loops give up too
         _stop_first(s)  # first, before anything else
         _set(outcome, EXIT_INTERRUPTED, "interrupted",
              "interrupted: the robot was stopped; the capture file keeps every completed sample")
