@@ -131,7 +131,8 @@ class RunOutcome:
 class _Session:
     """One run's devices, capture file and bookkeeping."""
 
-    def __init__(self, loaded: LoadedConfig, on_progress, control: RunControl, capture_dir: str | None):
+    def __init__(self, loaded: LoadedConfig, on_progress: Callable[[Progress], None] | None, control: RunControl,
+                 capture_dir: str | None):
         self.loaded = loaded
         self.cfg = loaded.config
         self.on_progress = on_progress or (lambda p: None)
@@ -367,7 +368,9 @@ def verify(loaded: LoadedConfig, *, tolerance_mm: float | None = None,
     return _execute(loaded, "verify", False, "bundle", on_progress, control, capture_dir, tol)
 
 
-def _execute(loaded, kind, write, method, on_progress, control, capture_dir, tolerance_mm) -> RunOutcome:
+def _execute(loaded: LoadedConfig, kind: str, write: bool, method: str,
+             on_progress: Callable[[Progress], None] | None, control: RunControl | None, capture_dir: str | None,
+             tolerance_mm: float | None) -> RunOutcome:
     control = control or RunControl()
     started = utc_now()
     outcome = RunOutcome(exit_code=1, status="error", message="the run ended unexpectedly", kind=kind)

@@ -8,11 +8,15 @@ never above the safety caps (the config refuses a motion section above them).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from app.geometry import MM, Pose
 from app.kinematics import ArmModel
+
+if TYPE_CHECKING:
+    from app.config import CellConfig
 
 PATH_CHECK_STEPS = 24  # at least this many checks per move
 MAX_STEP_RAD = np.radians(1.0)  # and at most 1° of joint travel between two checks
@@ -27,7 +31,7 @@ class SafetyLimits:
     clearance_m: float
 
     @staticmethod
-    def from_config(config) -> SafetyLimits:
+    def from_config(config: CellConfig) -> SafetyLimits:
         speed = min(config.motion.joint_speed_deg_s, config.safety.max_joint_speed_deg_s)
         accel = min(config.motion.joint_accel_deg_s2, config.safety.max_joint_accel_deg_s2)
         return SafetyLimits(
