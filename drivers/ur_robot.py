@@ -2,25 +2,25 @@
 
 The flange pose comes from the controller's own calibrated kinematics (``get_forward_kin`` with a
 zero TCP for the very joints read), and the run records it with the joints. Every call into the
-client is bounded in time: ur_rtde calls block on sockets (a dead controller can hold one for
-minutes), so each runs on a daemon thread that we stop waiting for; a client that overran is never
-called again. The constructors cannot be bounded that way (they hold the GIL while they block), so
-``connect`` first probes the dashboard and the RTDE handshake with Python sockets and timeouts.
+client is bounded in time (``drivers.ur_client``): ur_rtde calls block on sockets (a dead controller
+can hold one for minutes), so each runs on a daemon thread that we stop waiting for; a client that
+overran is never called again. The constructors cannot be bounded that way (they hold the GIL while
+they block), so ``connect`` first probes the dashboard and the RTDE handshake with Python sockets and
+timeouts.
 
 Protective stop, emergency stop, the control script stopping or a lost link raise ``DeviceFault``
-(exit 5) with one line that says which. ``setTcp`` is active only for the program that is running
-(ur_rtde's control script); ``tcp_write: installation`` makes the value last, see docs/ur.md.
+(exit 5) with one line that says which; so does an operator's abort (``AdapterContext.cancel``) in
+the middle of a move. ``stop()`` never queues behind the run's calls: it takes the client if it is
+free within ``STOP_LOCK_S``, else it sends the dashboard's ``stop`` at once. ``setTcp`` is active only
+for the program that is running (ur_rtde's control script); ``tcp_write: installation`` makes the
+value last, see docs/ur.md.
 """
 
 from __future__ import annotations
 
-import atexit
 import contextlib
 import math
-import os
 import socket
-import struct
-import sys
 import threading
 import time
 from datetime import UTC, datetime
@@ -35,8 +35,9 @@ from app.geometry import Pose, matrix_to_rotvec, rotvec_to_matrix
 from app.motion_timing import trapezoid_duration
 from drivers.base import AdapterContext, Clock, JointReading, RobotAdapter, WallClock
 from drivers.settings import RobotSettings
+from drivers.ur_client import RTDE_PORT, BoundedCalls, first_line, rtde_handshake
 
-DASHBOARD_PORT, RTDE_PORT = 29999, 30004
+DASHBOARD_PORT = 29999
 RUNTIME_PLAYING = 2
 RUNTIME_NAMES = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
 SAFETY_NAMES = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP",
@@ -47,15 +48,13 @@ BIT_PROTECTIVE, BIT_SAFEGUARD, BIT_SYS_ESTOP, BIT_ROBOT_ESTOP, BIT_ESTOP, BIT_VI
 RECEIVE_VARIABLES = ["timestamp", "actual_q", "actual_qd", "robot_mode", "safety_mode", "runtime_state",
                      "safety_status_bits", "robot_status_bits"]
 POLL_S = 0.01
+STOP_LOCK_S = 0.2  # stop() waits this long for a call in progress to end, then uses the dashboard
 STOPPED_SHORT_S = 0.25  # at rest this long, short of the target and no motion running: stopped
 READBACK_TOLERANCE = 1e-6  # m and rad: setTcp → getTCPOffset is exact on a controller
 #: ur_rtde 1.6.5 sends an all-zero TCP to getForwardKinematics in a 6-register recipe, so the script
 #: reads the offset from registers 6..11 left over from the previous command; this offset (1e-12 rad
 #: about z, nothing physical) selects the 12-register recipe that carries it.
 ZERO_TCP = [0.0, 0.0, 0.0, 0.0, 0.0, 1e-12]
-
-_abandoned: list[object] = []  # clients with a call that never returned: never destroyed, see close()
-_exit_hook_registered = False
 
 
 class URRobotSettings(RobotSettings):
@@ -102,14 +101,6 @@ def tcp_script(tcp: Pose, note: str = "") -> str:
     return head + "set_tcp(p[{}])\n".format(", ".join(f"{x:.9g}" for x in v))
 
 
-def _exit_without_destructors() -> None:
-    """At exit with abandoned clients: their destructors may block forever on a dead link."""
-    if _abandoned:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(5)
-
-
 class URRobot(RobotAdapter):
     """A UR e-Series or CB3 arm running ur_rtde's control script (uploaded at connect)."""
 
@@ -120,10 +111,11 @@ class URRobot(RobotAdapter):
         self.settings = settings
         self._clock = context.clock if isinstance(context.clock, WallClock) else WallClock()
         self.name = f"UR {settings.host}"
+        self._cancel: threading.Event = context.cancel
         self._control = None
         self._receive = None
-        self._lock = threading.Lock()  # one call at a time into the clients
-        self._stuck = False  # a call overran: the clients are abandoned
+        # one call at a time into the clients; a call that overruns abandons both (they share the link)
+        self._calls = BoundedCalls(self.name, settings.call_timeout_s, lambda: (self._control, self._receive))
         self._fault: str | None = None
 
     @property
@@ -132,46 +124,12 @@ class URRobot(RobotAdapter):
 
     # ------------------------------------------------------------------------ bounded calls
     def _call(self, what: str, fn, *args, timeout: float | None = None):
-        """Run one client call on a daemon thread; DeviceFault if it fails or overruns."""
-        timeout = self.settings.call_timeout_s if timeout is None else timeout
-        if self._stuck:
-            raise DeviceFault(f"{self.name}: not answering (an earlier call never returned)")
-        if not self._lock.acquire(timeout=timeout):
-            raise DeviceFault(f"{self.name}: {what}: the client is busy with a call that has not returned")
-        box: dict = {}
-        done = threading.Event()
+        """One client call on a worker thread; DeviceFault if it fails or overruns (``drivers.ur_client``)."""
+        return self._calls.call(what, fn, *args, timeout=timeout)
 
-        def run() -> None:
-            try:
-                box["value"] = fn(*args)
-            except BaseException as exc:
-                box["error"] = exc
-            finally:
-                done.set()
-
-        try:
-            threading.Thread(target=run, daemon=True, name=f"ur-{what}").start()
-            if not done.wait(timeout):
-                self._abandon()
-                raise DeviceFault(f"{self.name}: {what} did not return within {timeout:g} s (controller not answering)")
-        finally:
-            if done.is_set():
-                self._lock.release()
-        if "error" in box:
-            first = (str(box["error"]).strip().splitlines() or [type(box["error"]).__name__])[0]
-            raise DeviceFault(f"{self.name}: {what} failed: {first}")
-        return box["value"]
-
-    def _abandon(self) -> None:
-        """Never call into (nor destroy) these clients again: a thread is still inside one."""
-        self._stuck = True
-        for client in (self._control, self._receive):
-            if client is not None:
-                _abandoned.append(client)
-        global _exit_hook_registered
-        if not _exit_hook_registered:
-            _exit_hook_registered = True
-            atexit.register(_exit_without_destructors)
+    @property
+    def _stuck(self) -> bool:
+        return self._calls.stuck
 
     # ------------------------------------------------------------------------------ connect
     def connect(self) -> None:
@@ -183,7 +141,7 @@ class URRobot(RobotAdapter):
         try:
             self._receive = rtde_receive.RTDEReceiveInterface(s.host, s.rtde_frequency_hz, RECEIVE_VARIABLES)
         except RuntimeError as exc:
-            raise DeviceFault(f"{self.name}: RTDE receive interface: {_first_line(exc)}") from None
+            raise DeviceFault(f"{self.name}: RTDE receive interface: {first_line(exc)}") from None
         flags = rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
         if not s.remote_control_check:
             flags |= rtde_control.RTDEControlInterface.FLAG_DISABLE_REMOTE_CONTROL_CHECK
@@ -191,7 +149,7 @@ class URRobot(RobotAdapter):
             self._control = rtde_control.RTDEControlInterface(s.host, s.rtde_frequency_hz, flags)
         except (RuntimeError, ValueError) as exc:
             self.close()
-            raise DeviceFault(f"{self.name}: cannot start ur_rtde's control script: {_first_line(exc)}") from None
+            raise DeviceFault(f"{self.name}: cannot start ur_rtde's control script: {first_line(exc)}") from None
         self._await_playing()
         self.check()
 
@@ -200,6 +158,8 @@ class URRobot(RobotAdapter):
         r = self._receive
         deadline = time.monotonic() + self.settings.connect_timeout_s
         while time.monotonic() < deadline:
+            if self._cancel.is_set():
+                raise DeviceFault(f"{self.name}: connect was aborted")
             if self._call("runtime state", r.getRuntimeState) == RUNTIME_PLAYING:
                 return
             time.sleep(1.0 / self.settings.rtde_frequency_hz)  # one RTDE cycle: the next state arrives
@@ -218,10 +178,7 @@ class URRobot(RobotAdapter):
                                       f"Remote Control switch); dashboard said {answer!r}")
         try:
             with socket.create_connection((s.host, RTDE_PORT), timeout=t) as sock:
-                sock.sendall(struct.pack(">HBH", 5, ord("V"), 2))
-                _rtde_reply(sock, ord("V"))
-                sock.sendall(struct.pack(">HB", 3, ord("v")))
-                _rtde_reply(sock, ord("v"))
+                rtde_handshake(sock)
         except (OSError, ConnectionError) as exc:
             raise DeviceFault(f"{self.name}: RTDE (port {RTDE_PORT}) not answering: {exc}") from None
 
@@ -284,6 +241,8 @@ class URRobot(RobotAdapter):
         tol = math.radians(self.settings.arrive_tolerance_deg)
         still_since: float | None = None
         while True:
+            if self._cancel.is_set():  # the operator aborted: the run stops the arm next
+                raise DeviceFault(f"{self.name}: the move was aborted")
             self.check()
             running, q, qd = self._call("progress", lambda: (
                 c.getAsyncOperationProgressEx().isAsyncOperationRunning(), r.getActualQ(), r.getActualQd()))
@@ -307,14 +266,18 @@ class URRobot(RobotAdapter):
         return bool(self._call("isSteady", self._control.isSteady))
 
     def stop(self) -> None:
-        """stopJ through the control script; where it cannot take it (a fault, the script gone), the
-        dashboard's ``stop``. Never raises, and every step is bounded."""
+        """stopJ through the control script; where it cannot take it (a fault, the script gone, the client
+        still inside another call after ``STOP_LOCK_S``), the dashboard's ``stop``. Never raises, never
+        queues behind the run's calls, and every step is bounded."""
         c = self._control
         if c is not None and not self._stuck and not self._fault:
-            with contextlib.suppress(DeviceFault):
-                running = self._call("isProgramRunning", c.isProgramRunning)
-                if running and self._call("stopJ", c.stopJ, math.radians(self.settings.stop_decel_deg_s2), False) \
-                        is not False:
+            decel = math.radians(self.settings.stop_decel_deg_s2)
+
+            def stop_j() -> bool:
+                return bool(c.isProgramRunning()) and c.stopJ(decel, False) is not False
+
+            with contextlib.suppress(DeviceFault):  # ClientBusy included: a call in progress
+                if self._calls.call("stopJ", stop_j, lock_timeout=STOP_LOCK_S):
                     return
         if c is None and self._receive is None:
             return
@@ -457,31 +420,9 @@ class _Dashboard:
         return self._line(repr(cmd))
 
 
-def _rtde_reply(sock: socket.socket, kind: int) -> bytes:
-    head = _recv_exact(sock, 3)
-    size, got = struct.unpack(">HB", head)
-    body = _recv_exact(sock, size - 3)
-    if got != kind:
-        raise ConnectionError(f"unexpected RTDE reply {chr(got)!r}")
-    return body
-
-
-def _recv_exact(sock: socket.socket, n: int) -> bytes:
-    data = b""
-    while len(data) < n:
-        chunk = sock.recv(n - len(data))
-        if not chunk:
-            raise ConnectionError("connection closed")
-        data += chunk
-    return data
-
-
 def _ps_at_least(version: str, major: int, minor: int) -> bool:
     import re
 
     m = re.search(r"(\d+)\.(\d+)\.\d+", version)
     return bool(m) and (int(m.group(1)), int(m.group(2))) >= (major, minor)
 
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 
 import pytest
 
@@ -13,27 +12,19 @@ from app.config import load_config
 from app.hmi.button import start_button_listener
 from app.hmi.service import CellService
 from app.hmi.ur_button import URInputButton
-from tests.ur_fixtures import FakeUR, free_loopback
+from tests.ur_fixtures import FakeUR, free_loopback, until
 
 pytestmark = pytest.mark.timeout(60)
 
 INPUT = 9  # a configurable input: bit 9 of actual_digital_input_bits
 POLL_S = 0.02
-
-
-def _until(cond: Callable[[], bool], what: str, timeout: float = 10.0) -> None:
-    """Wait for ``cond`` with a deadline: the poller and the run are on other threads."""
-    end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-        time.sleep(0.005)
+CLOSE_BOUND_S = 2.0  # liveness: close takes about 0.5 s (the receive client's disconnect); hung would be 5 s
 
 
 def _polls_later(button: URInputButton, n: int = 5) -> None:
     """Let the poller read the input ``n`` more times (instead of sleeping and hoping it looked)."""
     start = button.polls
-    _until(lambda: button.polls >= start + n, f"{n} more polls")
+    until(lambda: button.polls >= start + n, f"{n} more polls")
 
 
 @pytest.fixture
@@ -54,7 +45,7 @@ def test_rising_edge_starts_one_run_and_presses_during_a_run_are_ignored(fake, m
     button = start_button_listener(loaded.config.button, service)  # as ``tcpcal serve`` makes it
     assert isinstance(button, URInputButton)
     try:
-        _until(lambda: button.connected, "the button to connect")
+        until(lambda: button.connected, "the button to connect")
         _polls_later(button)
         assert button.presses == 0 and service.state()["run"] == 0
         fake.set_input(INPUT, False)
@@ -66,16 +57,16 @@ def test_rising_edge_starts_one_run_and_presses_during_a_run_are_ignored(fake, m
         assert button.presses == 0
 
         fake.set_input(INPUT, True)
-        _until(lambda: service.state()["run"] == 1, "the run to start")
+        until(lambda: service.state()["run"] == 1, "the run to start")
         assert button.presses == 1
         _polls_later(button)  # held high: still one press, one run
         assert button.presses == 1 and service.state()["run"] == 1
 
-        _until(lambda: service.state()["state"] == "awaiting_decision", "the run to reach the decision")
+        until(lambda: service.state()["state"] == "awaiting_decision", "the run to reach the decision")
         fake.set_input(INPUT, False)
         _polls_later(button)
         fake.set_input(INPUT, True)
-        _until(lambda: button.presses == 2, "the second press")
+        until(lambda: button.presses == 2, "the second press")
         assert service.state()["run"] == 1  # ignored: a run was going
         assert service.state()["state"] == "awaiting_decision"
 
@@ -88,7 +79,7 @@ def test_rising_edge_starts_one_run_and_presses_during_a_run_are_ignored(fake, m
         button.close()
         took = time.monotonic() - t0
     assert not button.alive
-    assert took < 2.0
+    assert took < CLOSE_BOUND_S
 
 
 def test_a_lost_controller_is_retried_and_the_button_works_again(make_config):
@@ -97,25 +88,25 @@ def test_a_lost_controller_is_retried_and_the_button_works_again(make_config):
     button = URInputButton(host, 0, POLL_S, service, retry_s=0.2)
     fake = None
     try:
-        _until(lambda: button.error is not None, "the first connection attempt to fail")
+        until(lambda: button.error is not None, "the first connection attempt to fail")
         assert not button.connected and button.alive  # nobody there yet: retrying, not dead
 
         fake = FakeUR(host)
-        _until(lambda: button.connected, "the button to connect")
+        until(lambda: button.connected, "the button to connect")
         assert button.error is None
         fake.set_input(0, True)
-        _until(lambda: button.presses == 1, "the first press")
+        until(lambda: button.presses == 1, "the first press")
         assert service.state()["run"] == 1
         assert service.wait(30)
 
         fake.stop()  # the controller goes away (its sockets close)
-        _until(lambda: not button.connected, "the lost link to be noticed")
+        until(lambda: not button.connected, "the lost link to be noticed")
         assert "RTDE" in (button.error or "") and button.alive
 
         fake = FakeUR(host)
-        _until(lambda: button.connected, "the button to reconnect")
+        until(lambda: button.connected, "the button to reconnect")
         fake.set_input(0, True)
-        _until(lambda: button.presses == 2, "a press after the reconnect")
+        until(lambda: button.presses == 2, "a press after the reconnect")
         assert service.state()["run"] == 2
         assert service.wait(30)
         assert service.state()["state"] == "done"
@@ -126,7 +117,7 @@ def test_a_lost_controller_is_retried_and_the_button_works_again(make_config):
         if fake is not None:
             fake.stop()
     assert not button.alive
-    assert took < 2.0
+    assert took < CLOSE_BOUND_S
 
 
 def test_input_out_of_range_is_refused(make_config):

@@ -15,7 +15,9 @@ from app.config import load_config
 from tests.ur_fixtures import FakeUR, capture_files, cell_config, free_loopback, run_calibrate
 
 pytestmark = pytest.mark.timeout(120)
-FAULT_BOUND_S = 45.0  # a fault run ends well within this (every client call is bounded)
+#: liveness, not speed: a fault run takes about 5 s here, so this only fails if something hangs (every
+#: client call is bounded)
+FAULT_BOUND_S = 45.0
 
 
 def _samples(path) -> int:
@@ -98,6 +100,6 @@ def test_dashboard_silent_at_connect_exits_5_quickly(tmp_path):
         done = run_calibrate(config, tmp_path / "out.json", tmp_path, timeout=30)
         assert done.returncode == 5, done.stderr
         assert "dashboard server did not answer" in done.stderr
-        assert time.monotonic() - t0 < 20
+        assert time.monotonic() - t0 < 20  # about 5 s: the 3 s connect timeout, then the exit
     finally:
         fake.stop()

@@ -14,7 +14,9 @@ import select
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import yaml
@@ -140,3 +142,35 @@ def run_calibrate(config: Path, out_json: Path, cwd: Path, timeout: float = 90.0
 
 def capture_files(tmp: Path) -> list[Path]:
     return sorted((tmp / "runs").glob("capture-*.json"))
+
+
+def until(cond: Callable[[], bool], what: str, timeout: float = 10.0) -> None:
+    """Wait for ``cond`` (state on another thread or in the fake) with a deadline."""
+    end = time.monotonic() + timeout
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(0.005)
+
+
+class Background:
+    """``fn(*args)`` on a daemon thread; ``result`` joins it (bounded) and returns or re-raises."""
+
+    def __init__(self, fn: Callable, *args):
+        self._box: dict = {}
+        self._thread = threading.Thread(target=self._run, args=(fn, args), daemon=True, name="test-background")
+        self._thread.start()
+
+    def _run(self, fn: Callable, args: tuple) -> None:
+        try:
+            self._box["value"] = fn(*args)
+        except BaseException as exc:
+            self._box["error"] = exc
+
+    def result(self, timeout: float):
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            raise AssertionError(f"still running after {timeout:g} s")
+        if "error" in self._box:
+            raise self._box["error"]
+        return self._box["value"]

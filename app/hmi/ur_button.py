@@ -6,47 +6,33 @@ ignored. The level seen when the link comes up is only the baseline, so a button
 input) at start-up or across a reconnect does not start a run by itself.
 
 The controller must never take the cell screen down with it: the poller is a daemon thread, every call
-into ur_rtde is bounded in time (as in ``drivers.ur_robot``), and a lost or refused connection is logged,
-shown in ``error``/``connected`` and retried every ``retry_s``. ur_rtde is imported only when a button
-is made (a missing ur_rtde is an InputError then, not a silently dead button), so the mock cell never
-needs it. ``RTDEReceiveInterface``'s constructor cannot be bounded (it holds the GIL while it blocks),
-so each connect first checks the RTDE handshake with a Python socket and a timeout.
+into ur_rtde is bounded in time (``drivers.ur_client``, shared with ``drivers.ur_robot``), and a lost or
+refused connection is logged, shown in ``error``/``connected`` and retried every ``retry_s``. ur_rtde is
+imported only when a button is made (a missing ur_rtde is an InputError then, not a silently dead
+button), so the mock cell never needs it. ``RTDEReceiveInterface``'s constructor cannot be bounded (it
+holds the GIL while it blocks), so each connect first checks the RTDE handshake with a Python socket and
+a timeout.
 """
 
 from __future__ import annotations
 
-import atexit
 import contextlib
 import logging
-import os
 import socket
-import struct
-import sys
 import threading
 from collections.abc import Callable
 from typing import Any
 
 from app.errors import DeviceFault, InputError
 from app.hmi.service import Busy, CellService
+from drivers.ur_client import RTDE_PORT, BoundedCalls, first_line, rtde_handshake
 
-RTDE_PORT = 30004
 VARIABLES = ["actual_digital_input_bits"]
 RETRY_S = 3.0  # between connection attempts while the controller is away
 CALL_TIMEOUT_S = 2.0  # any single call into the client, and the handshake probe
 INPUTS = 18
 
 log = logging.getLogger("tcpcal.hmi.ur_button")
-
-_abandoned: list[object] = []  # clients with a call that never returned: never destroyed
-_exit_hook_registered = False
-
-
-def _exit_without_destructors() -> None:
-    """At exit with abandoned clients: their destructors may block forever on a dead link."""
-    if _abandoned:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(5)
 
 
 class URInputButton:
@@ -77,6 +63,7 @@ class URInputButton:
         self.connected = False
         self.error: str | None = None  # why the button is not working right now, for the screen and logs
         self._client: Any = None
+        self._calls: BoundedCalls | None = None  # one per client: a stuck one is abandoned with its client
         self._probe_sock: socket.socket | None = None
         self._level: bool | None = None
         self._stop = threading.Event()
@@ -103,9 +90,11 @@ class URInputButton:
         if self._stop.is_set():
             return
         try:
-            self._client = self._rtde_receive.RTDEReceiveInterface(self.host, self.frequency_hz, VARIABLES)
+            client = self._rtde_receive.RTDEReceiveInterface(self.host, self.frequency_hz, VARIABLES)
         except (RuntimeError, ValueError) as exc:
-            raise DeviceFault(f"{self.name}: RTDE receive interface: {_first_line(exc)}") from None
+            raise DeviceFault(f"{self.name}: RTDE receive interface: {first_line(exc)}") from None
+        self._client = client
+        self._calls = BoundedCalls(self.name, self.call_timeout_s, lambda: (client,), thread_name="ur-button")
         self._level = None
 
     def _poll(self) -> None:
@@ -157,46 +146,23 @@ class URInputButton:
                 self._probe_sock = sock  # close() shuts it, so a hung controller does not delay closing
                 if self._stop.is_set():
                     return
-                sock.sendall(struct.pack(">HBH", 5, ord("V"), 2))
-                _reply(sock, ord("V"))
-                sock.sendall(struct.pack(">HB", 3, ord("v")))
-                _reply(sock, ord("v"))
+                rtde_handshake(sock)
         except (OSError, ConnectionError) as exc:
             raise DeviceFault(f"{self.name}: RTDE (port {RTDE_PORT}) not answering: {exc}") from None
         finally:
             self._probe_sock = None
 
     def _call(self, what: str, fn: Callable[[], Any], timeout: float | None = None) -> Any:
-        """Run one client call on a daemon thread; DeviceFault if it fails or overruns."""
-        timeout = self.call_timeout_s if timeout is None else timeout
-        box: dict[str, Any] = {}
-        done = threading.Event()
-
-        def run() -> None:
-            try:
-                box["value"] = fn()
-            except BaseException as exc:
-                box["error"] = exc
-            finally:
-                done.set()
-
-        threading.Thread(target=run, daemon=True, name=f"ur-button-{what}").start()
-        if not done.wait(timeout):
-            self._abandon()
-            raise DeviceFault(f"{self.name}: {what} did not return within {timeout:g} s (controller not answering)")
-        if "error" in box:
-            raise DeviceFault(f"{self.name}: {what} failed: {_first_line(box['error'])}")
-        return box["value"]
-
-    def _abandon(self) -> None:
-        """A thread is still inside the client: never call into it (nor destroy it) again."""
-        global _exit_hook_registered
-        if self._client is not None:
-            _abandoned.append(self._client)
-            self._client = None
-        if not _exit_hook_registered:
-            _exit_hook_registered = True
-            atexit.register(_exit_without_destructors)
+        """One client call on a worker thread; DeviceFault if it fails or overruns (then the client is
+        abandoned, and the next connection makes a new one)."""
+        calls = self._calls
+        if calls is None:
+            raise DeviceFault(f"{self.name}: not connected")
+        try:
+            return calls.call(what, fn, timeout=timeout)
+        finally:
+            if calls.stuck:
+                self._client = None
 
     def _disconnect(self) -> None:
         """Bounded; a client whose disconnect overruns is abandoned (by ``_call``), not destroyed."""
@@ -223,24 +189,3 @@ class URInputButton:
         """The poller thread is still running (False once ``close`` has finished)."""
         return self._thread.is_alive()
 
-
-def _reply(sock: socket.socket, kind: int) -> bytes:
-    size, got = struct.unpack(">HB", _recv_exact(sock, 3))
-    body = _recv_exact(sock, size - 3)
-    if got != kind:
-        raise ConnectionError(f"unexpected RTDE reply {chr(got)!r}")
-    return body
-
-
-def _recv_exact(sock: socket.socket, n: int) -> bytes:
-    data = b""
-    while len(data) < n:
-        chunk = sock.recv(n - len(data))
-        if not chunk:
-            raise ConnectionError("connection closed")
-        data += chunk
-    return data
-
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]

@@ -157,6 +157,7 @@ class Controller:
         self.frozen = False
         self.faults = dict(faults or {})  # kind -> move number (1-based) it fires in the middle of
         self.scheduled: list[tuple[float, str]] = []
+        self.last_movej: dict | None = None  # the target, speed and acceleration the last movej asked for
         self.counts: dict[str, int] = {"movej": 0, "stopj": 0, "stopl": 0, "set_tcp": 0, "stop_script": 0,
                                        "dashboard_stop": 0, "scripts": 0}
         self.log = log or (lambda msg: None)
@@ -349,6 +350,8 @@ class Controller:
 
     def _movej(self, q: np.ndarray, v: float, a: float, asynchronous: bool) -> bool:
         self.counts["movej"] += 1
+        self.last_movej = {"q_rad": [float(x) for x in q], "speed_rad_s": v, "accel_rad_s2": a,
+                           "asynchronous": asynchronous}
         q_now, _ = self.joints()
         self.q = q_now
         if self.safety_mode != SAFETY_NORMAL:
@@ -404,4 +407,5 @@ class Controller:
             return {"q_rad": q.tolist(), "moving": self.motion is not None, "runtime_state": self.runtime_state,
                     "safety_mode": self.safety_mode, "active_tcp": self.active_tcp,
                     "installation_tcp": self.installation_tcp, "installation": self.installation,
-                    "digital_inputs": self.digital_inputs, "counts": dict(self.counts)}
+                    "digital_inputs": self.digital_inputs, "last_movej": self.last_movej,
+                    "counts": dict(self.counts)}
