@@ -3,9 +3,12 @@
 A capture sends RIG_TRIGGER with a fresh sequence number and collects one RIG_RESULT per burst and
 receiver (or one RIG_RESULT_FD per burst), then RIG_ENV. With ``trigger: sync`` and a CANopen robot on the
 same bus the trigger is armed and fired by the SYNC that also latches the joints, which the capture
-returns as ``joints``. A frame that never comes or a receiver that heard nothing is NaN, not an error;
-a malformed or out-of-sequence frame is rejected and counted, and more than ``max_rejected_frames`` of
-them is a DeviceFault naming the frame.
+returns as ``joints``. A result frame that never comes or a receiver that heard nothing is NaN, not an
+error; a malformed or out-of-sequence frame is rejected and counted, and more than ``max_rejected_frames``
+of them is a DeviceFault naming the frame. A capture without its RIG_ENV (no temperature: the sample
+would be unusable), or whose RIG_ENV reports a temperature sensor fault (status bit 0) or a refused
+trigger (bit 2), is a DeviceFault; bit 1 (no humidity sensor) gives humidity None. An abort
+(``context.cancel``) ends a capture's wait at once.
 """
 
 from __future__ import annotations
@@ -35,7 +38,9 @@ from drivers.rig_protocol import (
     NO_HUMIDITY_RAW,
     RESULT,
     RESULT_FD,
+    STATUS_BUSY,
     STATUS_NO_HUMIDITY,
+    STATUS_TEMP_FAULT,
     TRIGGER,
     RigFrames,
 )
@@ -53,7 +58,8 @@ class RigBusSettings(_Section):
 
 
 class RigFaultSettings(_Section):
-    fault: Literal["out_of_sequence", "malformed", "silent_receiver", "mute"]
+    fault: Literal["out_of_sequence", "malformed", "silent_receiver", "mute", "no_env", "temperature_fault",
+                   "no_humidity", "refuse_trigger"]
     at_capture: int = Field(default=1, ge=1)
     receiver: int = Field(default=0, ge=0)
     persist: bool = False
@@ -195,11 +201,15 @@ class CANRig(RigAdapter):
         self._last_rejected = detail
         total = sum(self.rejected.values())
         if total > self.settings.max_rejected_frames:
-            if self.robot is not None:
-                self.robot.stop()
-            raise DeviceFault(f"rig: {total} rejected frames (limit {self.settings.max_rejected_frames}; "
-                              f"{self.rejected['malformed']} malformed, {self.rejected['out_of_sequence']} out of "
-                              f"sequence), last: {detail}")
+            self._fault(f"rig: {total} rejected frames (limit {self.settings.max_rejected_frames}; "
+                        f"{self.rejected['malformed']} malformed, {self.rejected['out_of_sequence']} out of "
+                        f"sequence), last: {detail}")
+
+    def _fault(self, message: str) -> None:
+        """Stop the robot sharing the bus (if any), then raise."""
+        if self.robot is not None:
+            self.robot.stop()
+        raise DeviceFault(message)
 
     def capture(self, bursts: int) -> RigCapture:
         if self.bus is None:
@@ -218,16 +228,20 @@ class CANRig(RigAdapter):
         tof = np.full((bursts, self.m), np.nan)
         got: dict[tuple[int, int], bool] = {}
         env = None
-        deadline = time.monotonic() + bursts * s.burst_period_s + s.timeout_margin_s
+        wait_s = bursts * s.burst_period_s + s.timeout_margin_s
+        deadline = time.monotonic() + wait_s
         expected = bursts if s.fd else bursts * self.m
+        cancel = self.context.cancel
         while env is None or len(got) < min(expected, env["RESULTS"]):
+            if cancel.is_set():
+                self._fault(f"rig: capture of sequence {seq} aborted by the operator")
             left = deadline - time.monotonic()
             if left <= 0:
                 break
             try:
-                msg = self.collector.frames.get(timeout=left)
+                msg = self.collector.frames.get(timeout=min(left, 0.05))
             except queue.Empty:
-                break
+                continue
             out = self._check_frame(msg, seq, bursts, got)
             if out is None:
                 continue
@@ -241,12 +255,21 @@ class CANRig(RigAdapter):
                 for j in range(self.m):
                     if sig[f"TOF_NS_{j}"] != NO_ECHO_NS and sig[f"QUALITY_{j}"] > 0:
                         tof[sig["BURST"], j] = sig[f"TOF_NS_{j}"] * 1e-9
-        temperature, humidity = math.nan, None
-        if env is not None:
-            temperature = float(env["TEMPERATURE"])
-            raw_h = round(env["HUMIDITY"] * 100)
-            if raw_h != NO_HUMIDITY_RAW and not int(env["STATUS"]) & STATUS_NO_HUMIDITY:
-                humidity = float(env["HUMIDITY"]) / 100.0
+        env_id = f"RIG_ENV (id 0x{self.frames.frame_id(ENV):03X})"
+        if env is None:
+            self._fault(f"rig: no RIG_ENV frame (id 0x{self.frames.frame_id(ENV):03X}) for sequence {seq} within "
+                        f"{wait_s * 1000:.0f} ms ({len(got)} of {expected} result frames came)")
+        status = int(env["STATUS"])
+        if status & STATUS_BUSY:
+            self._fault(f"rig: {env_id} sequence {seq} status bit 2: trigger refused ({bursts} bursts requested)")
+        if status & STATUS_TEMP_FAULT:
+            self._fault(f"rig: {env_id} sequence {seq} status bit 0: temperature sensor fault")
+        temperature, humidity = float(env["TEMPERATURE"]), None
+        if not math.isfinite(temperature):  # cannot come out of the DBC's i16, but never let NaN through
+            self._fault(f"rig: {env_id} sequence {seq}: temperature {temperature}")
+        raw_h = round(env["HUMIDITY"] * 100)
+        if raw_h != NO_HUMIDITY_RAW and not status & STATUS_NO_HUMIDITY:
+            humidity = float(env["HUMIDITY"]) / 100.0
         return RigCapture(tof, temperature, humidity, t0, self.clock.now() - t0, joints)
 
     def _check_frame(self, msg: can.Message, seq: int, bursts: int, got: dict) -> tuple[str, dict] | None:

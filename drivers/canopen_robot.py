@@ -8,11 +8,18 @@ every node's TPDOs; a node that does not answer is a fault. Heartbeats are polle
 has no heartbeat-timeout callback), EMCY and bus error frames become faults, and every fault stops all
 drives (quick stop) before it is raised as ``DeviceFault`` naming the node.
 
+``stop()`` quick-stops every drive over SDO and also sends RPDO1 with the quick-stop controlword (target =
+the last latched position), so an RPDO still buffered in a drive cannot re-enable it on a later SYNC (the
+rig's SYNCs go on after a stop). The move under way ends at once and sends no further SYNC or RPDO; a later
+``move_joints`` re-enables the drives. Every wait loop also gives up at once when ``context.cancel`` is set
+(the operator's abort).
+
 ``motion: cia402-pp`` moves all drives together: targets and per-joint profile speeds (scaled so that
 all arrive together) are set, then one SYNC actuates every RPDO with the new set-point bit at once.
 ``motion: external``: another controller or the operator moves the arm; ``prompt`` shows the target and
-the adapter waits until the arm is steady near it. TCP write-back goes to SDO objects of a controller
-node or to a JSON file (see docs/canopen-cell.md); either is read back and compared.
+the adapter waits until the arm is steady near it (or ``stop()`` / an abort ends the wait). TCP write-back
+goes to SDO objects of a controller node or to a JSON file (see docs/canopen-cell.md), either read back and
+compared; with ``write_back: none`` ``write_tcp`` returns None (nothing written).
 """
 
 from __future__ import annotations
@@ -39,6 +46,7 @@ from scipy.spatial.transform import Rotation
 
 from app.errors import DeviceFault, InputError
 from app.geometry import MM, Pose
+from app.motion_timing import trapezoid_duration
 from drivers.base import AdapterContext, Clock, JointReading, RobotAdapter, SimClock, WallClock
 from drivers.canopen_od import DEVICE_TYPE, GENERIC_PRODUCT, GENERIC_VENDOR_ID, generic_od
 from drivers.settings import RobotSettings
@@ -131,6 +139,9 @@ class SimulateSettings(_Section):
     time_scale: float = Field(default=1.0, gt=0, le=50)  # simulated devices move this much faster than wall time
     mover: bool = True  # motion external: a scripted mover answers the prompt by moving the simulated arm
     mover_error_deg: float = Field(default=0.05, ge=0)  # where the mover leaves each joint, off the target
+    #: the simulated drives' quick stop option code (0x605A): 5-8 stay in QUICK STOP ACTIVE, where an
+    #: enable-operation controlword re-enables them; 0-4 fall to SWITCH ON DISABLED once stopped
+    quick_stop_option: int = Field(default=6, ge=0, le=8)
     faults: list[FaultSettings] = []
 
 
@@ -201,7 +212,13 @@ class CANopenRobot(RobotAdapter):
         self._sdo_locks = {j.node: threading.Lock() for j in self.joints}
         self._moves = 0
         self._last: tuple[np.ndarray, np.ndarray] | None = None
+        self._counts: dict[int, int] = {}  # last latched position of every drive (counts)
+        self._status: dict[int, int] = {}  # last latched statusword of every drive
         self._connected = False
+        #: stop() bumps this; a move records it at its start and ends as soon as it changes
+        self._stop_gen = 0
+        self._needs_enable = False  # drives quick-stopped by stop(): the next move re-enables them
+        self._rpdo_lock = threading.Lock()  # RPDO1 map values and their transmission, one writer at a time
         if settings.write_back.mode == "sdo":
             self._sdo_locks[settings.write_back.node] = threading.Lock()
         for j in self.joints:
@@ -247,6 +264,12 @@ class CANopenRobot(RobotAdapter):
                             f"timeout {self.settings.heartbeat_timeout_s * 1000:.0f} ms)")
         if self._faults:
             self._raise()
+
+    def _check_cancel(self, what: str) -> None:
+        """The operator aborted: stop the drives and give up ``what`` at once."""
+        if self.context.cancel.is_set():
+            self.stop()
+            raise DeviceFault(f"canopen: {what} aborted by the operator")
 
     def _sdo(self, node_id: int, fn: Callable[[canopen.RemoteNode], object], what: str):
         """One SDO exchange per node at a time (canopen's SDO client is not thread-safe)."""
@@ -305,9 +328,11 @@ class CANopenRobot(RobotAdapter):
         self.network.nmt.send_command(0x82)  # reset communication, all nodes
         deadline = time.monotonic() + s.boot_timeout_s
         for j in self.joints:
-            if not booted[j.node].wait(max(deadline - time.monotonic(), 0.0)):
-                raise DeviceFault(f"canopen: {self._name(j.node)}: no boot-up within {s.boot_timeout_s:g} s "
-                                  f"after NMT reset")
+            while not booted[j.node].wait(min(max(deadline - time.monotonic(), 0.0), 0.05)):
+                self._check_cancel(f"connect: waiting for the boot-up of {self._name(j.node)}")
+                if time.monotonic() >= deadline:
+                    raise DeviceFault(f"canopen: {self._name(j.node)}: no boot-up within {s.boot_timeout_s:g} s "
+                                      f"after NMT reset")
         for j in self.joints:
             self._configure(j)
         self.network.nmt.send_command(0x01)  # start all nodes
@@ -315,6 +340,7 @@ class CANopenRobot(RobotAdapter):
         if s.motion == "cia402-pp":
             for d in self.drives:
                 self._enable(d)
+        self._needs_enable = False
         self.sync_sample()
 
     def _controller_node(self) -> canopen.RemoteNode:
@@ -373,6 +399,7 @@ class CANopenRobot(RobotAdapter):
         for j in self.joints:
             nmt = self.nodes[j.node].nmt
             while nmt.state != "OPERATIONAL":
+                self._check_cancel(f"connect: waiting for {self._name(j.node)} to be OPERATIONAL")
                 if time.monotonic() > deadline:
                     raise DeviceFault(f"canopen: {self._name(j.node)}: not OPERATIONAL after NMT start "
                                       f"(state {nmt.state})")
@@ -392,8 +419,10 @@ class CANopenRobot(RobotAdapter):
         sw = self._read(j.node, 0x6041)
         if sw & 0x6F != 0x27:
             self._raise(f"{self._name(j.node)}: not OPERATION ENABLED (statusword 0x{sw:04X})")
-        self.nodes[j.node].rpdo[1][0x6040].raw = CW_ENABLE
-        self.nodes[j.node].rpdo[1][0x607A].raw = pos
+        with self._rpdo_lock:
+            self.nodes[j.node].rpdo[1][0x6040].raw = CW_ENABLE
+            self.nodes[j.node].rpdo[1][0x607A].raw = pos
+        self._counts[j.node] = pos
 
     def _start_simulator(self) -> None:
         from drivers.canopen_sim.cell import AxisSpec, SimCell
@@ -405,7 +434,7 @@ class CANopenRobot(RobotAdapter):
         wb = self.settings.write_back
         controller = (wb.node, [(o.index, o.subindex, o.type) for o in wb.objects]) if wb.mode == "sdo" else None
         self.sim = SimCell(self.channel, axes, self.settings.heartbeat_ms, sim.time_scale, controller,
-                           fd=self.settings.bus.fd)
+                           fd=self.settings.bus.fd, quick_stop_option=sim.quick_stop_option)
         if self.settings.motion == "external" and sim.mover and "prompt" not in self.context.extras:
             self.prompt = self._scripted_mover
 
@@ -467,14 +496,16 @@ class CANopenRobot(RobotAdapter):
                         f"of SYNC {self._sync_count}")
         q = np.empty(len(self.joints))
         v = np.empty(len(self.joints))
-        self._status = {}
+        status = {}
         for i, j in enumerate(self.joints):
             data = sample.got[(j.node, 1)][0]
             pos, vel = struct.unpack_from("<ii", data) if len(data) >= 8 else (struct.unpack_from("<i", data)[0], 0)
             q[i] = math.radians(j.zero_offset_deg) + j.sign * pos / j.counts_per_rad
             v[i] = j.sign * vel / j.counts_per_rad
             if j.profile == "cia402":
-                self._status[j.node] = struct.unpack_from("<H", sample.got[(j.node, 2)][0])[0]
+                status[j.node] = struct.unpack_from("<H", sample.got[(j.node, 2)][0])[0]
+                self._counts[j.node] = pos
+        self._status = status
         self._last = (q, v)
         return JointReading(q, t_cell)
 
@@ -495,12 +526,14 @@ class CANopenRobot(RobotAdapter):
         q_target = np.asarray(q_rad, float)
         if q_target.shape != (len(self.joints),):
             raise DeviceFault(f"canopen: target has {q_target.size} joints, the cell has {len(self.joints)}")
+        gen = self._stop_gen  # a stop() from now on ends this move
+        self._check_cancel("move")
         self._moves += 1
         self._schedule_faults()
         if self.settings.motion == "external":
-            self._move_external(q_target)
+            self._move_external(q_target, gen)
         else:
-            self._move_pp(q_target, speed_rad_s, accel_rad_s2)
+            self._move_pp(q_target, speed_rad_s, accel_rad_s2, gen)
 
     def _schedule_faults(self) -> None:
         if self.sim is None:
@@ -509,15 +542,20 @@ class CANopenRobot(RobotAdapter):
             if f.at_move == self._moves:
                 self.sim.inject_later(f.delay_s, f.fault, node=f.node, code=f.code)
 
-    def _move_pp(self, q_target: np.ndarray, speed: float, accel: float) -> None:
+    def _move_pp(self, q_target: np.ndarray, speed: float, accel: float, gen: int) -> None:
+        if self._needs_enable:  # quick-stopped by an earlier stop(): this move is a new command
+            for d in self.drives:
+                self._enable(d)
+            self._needs_enable = False
+            if self._stop_gen != gen:
+                self.stop()  # the stop raced the re-enable: make sure it wins
+        self._check_stopped(gen)
         start = self.sync_sample().q_rad
         dist = np.abs(q_target - start)
         dmax = float(dist.max())
         if dmax < 1e-9:
             return
-        from drivers.canopen_sim.motion import Trapezoid
-
-        duration = Trapezoid(0.0, dmax, speed, accel, accel, 0.0).duration
+        duration = trapezoid_duration(dmax, speed, accel)
         targets = {}
         for i, j in enumerate(self.joints):
             scale = dist[i] / dmax  # same profile shape on every joint: all arrive together
@@ -526,49 +564,75 @@ class CANopenRobot(RobotAdapter):
             self._write(j.node, 0x6083, None, max(1, round(accel * scale * cpr)))
             self._write(j.node, 0x6084, None, max(1, round(accel * scale * cpr)))
             targets[j.node] = round(j.sign * (q_target[i] - math.radians(j.zero_offset_deg)) * cpr)
-        self._send_rpdos(targets, CW_ENABLE | CW_CHANGE_IMMEDIATELY)
-        self.sync_sample()  # actuates the targets with the set-point bit low
-        self._send_rpdos(targets, CW_ENABLE | CW_CHANGE_IMMEDIATELY | CW_NEW_SETPOINT)
-        self.sync_sample()  # one SYNC: every drive starts now
-        deadline = time.monotonic() + duration * 1.5 + self.settings.move_timeout_margin_s
+        self._send_rpdos(targets, CW_ENABLE | CW_CHANGE_IMMEDIATELY, gen)
+        self._motion_sync(gen)  # actuates the targets with the set-point bit low
+        self._send_rpdos(targets, CW_ENABLE | CW_CHANGE_IMMEDIATELY | CW_NEW_SETPOINT, gen)
+        self._motion_sync(gen)  # one SYNC: every drive starts now
+        limit = duration * 1.5 + self.settings.move_timeout_margin_s
+        deadline = time.monotonic() + limit
         acked = False
         while True:
-            self._clock_wait(self.settings.sync_period_s)
-            self.sync_sample()
+            self._clock_wait(self.settings.sync_period_s, "move")
+            self._motion_sync(gen)
             status = self._status
             for node_id, sw in status.items():
                 if sw & SW_FAULT:
                     self._raise(f"{self._name(node_id)}: drive fault during motion (statusword 0x{sw:04X})")
             if not acked and all(sw & SW_SETPOINT_ACK for sw in status.values()):
                 acked = True
-                self._send_rpdos(targets, CW_ENABLE | CW_CHANGE_IMMEDIATELY)
+                self._send_rpdos(targets, CW_ENABLE | CW_CHANGE_IMMEDIATELY, gen)
             if acked and all(sw & SW_TARGET_REACHED and not sw & SW_SETPOINT_ACK for sw in status.values()):
                 return
             if time.monotonic() > deadline:
                 late = [n for n, sw in status.items() if not sw & SW_TARGET_REACHED] or list(status)
-                self._raise(f"{self._name(late[0])}: target not reached within "
-                            f"{duration * 1.5 + self.settings.move_timeout_margin_s:.1f} s")
+                self._raise(f"{self._name(late[0])}: target not reached within {limit:.1f} s")
 
-    def _send_rpdos(self, targets: dict[int, int], controlword: int) -> None:
-        for node_id, target in targets.items():
-            rpdo = self.nodes[node_id].rpdo[1]
-            rpdo[0x6040].raw = controlword
-            rpdo[0x607A].raw = target
-            try:
-                rpdo.transmit()
-            except can.CanError as exc:
-                self._raise(f"{self._name(node_id)}: RPDO1 not sent: {exc}")
+    def _check_stopped(self, gen: int) -> None:
+        """End the move at once if the operator aborted or stop() was called since it began."""
+        self._check_cancel("move")
+        if self._stop_gen != gen:
+            nodes = ", ".join(str(d.node) for d in self.drives) or "none"
+            raise DeviceFault(f"canopen: move ended by a quick stop before arrival (drive nodes {nodes})")
 
-    def _clock_wait(self, seconds: float) -> None:
-        time.sleep(seconds)  # the SYNC cycle's pace: wall time, the bus is real time
+    def _motion_sync(self, gen: int) -> None:
+        """One SYNC of a move, unless the move has been stopped (then no SYNC may actuate its RPDOs)."""
+        self._check_stopped(gen)
+        self.sync_sample()
 
-    def _move_external(self, q_target: np.ndarray) -> None:
+    def _send_rpdos(self, targets: dict[int, int], controlword: int, gen: int) -> None:
+        failure = None
+        with self._rpdo_lock:  # stop() takes the lock too: once it has sent quick stop, nothing overrides it
+            if self.context.cancel.is_set() or self._stop_gen != gen:
+                targets = {}  # stopped: send nothing, and say so below (outside the lock: stop() needs it)
+            for node_id, target in targets.items():
+                rpdo = self.nodes[node_id].rpdo[1]
+                rpdo[0x6040].raw = controlword
+                rpdo[0x607A].raw = target
+                try:
+                    rpdo.transmit()
+                except can.CanError as exc:
+                    failure = f"{self._name(node_id)}: RPDO1 not sent: {exc}"
+                    break
+        if failure is not None:
+            self._raise(failure)
+        self._check_stopped(gen)
+
+    def _clock_wait(self, seconds: float, what: str) -> None:
+        """The SYNC cycle's pace (wall time: the bus is real time); an abort ends the wait at once."""
+        if self.context.cancel.wait(seconds):
+            self._check_cancel(what)
+
+    def _move_external(self, q_target: np.ndarray, gen: int) -> None:
         ext = self.settings.external
         self.prompt(q_target)
         tol, vmax = math.radians(ext.tolerance_deg), math.radians(ext.steady_deg_s)
         deadline = time.monotonic() + ext.timeout_s
         steady_since = None
+        what = "motion external: waiting for the arm at the target"
         while True:
+            self._check_cancel(what)
+            if self._stop_gen != gen:
+                raise DeviceFault(f"canopen: {what} ended by stop()")
             reading = self.sync_sample()
             _, v = self._last
             near = np.all(np.abs(reading.q_rad - q_target) < tol) and np.all(np.abs(v) < vmax)
@@ -584,7 +648,7 @@ class CANopenRobot(RobotAdapter):
                 raise DeviceFault(f"canopen: arm not steady at the target within {ext.timeout_s:g} s "
                                   f"(joint {worst + 1} is {math.degrees(reading.q_rad[worst] - q_target[worst]):+.2f}"
                                   f" deg off)")
-            self._clock_wait(self.settings.sync_period_s)
+            self._clock_wait(self.settings.sync_period_s, what)
 
     def _print_prompt(self, q_target: np.ndarray) -> None:
         joints = ", ".join(f"{d:.2f}" for d in np.degrees(q_target))
@@ -598,11 +662,36 @@ class CANopenRobot(RobotAdapter):
         self.sim.guide(q_target + err)
 
     def stop(self) -> None:
-        """Quick stop on every drive; if SDO is busy or fails, NMT stop-all (drives stop on leaving
-        OPERATIONAL). Never raises."""
+        """Quick stop on every drive, safe at any time and from any thread; never raises.
+
+        1. The move under way (if any) ends at its next step and sends no more SYNCs or RPDOs.
+        2. RPDO1 with the quick-stop controlword and target = the last latched position replaces whatever
+           RPDO a drive still holds for the next SYNC (a synchronous RPDO is actuated on the next SYNC,
+           which may be the rig's: an old enable + new set-point would re-enable a drive whose quick stop
+           option code keeps it in QUICK STOP ACTIVE).
+        3. Quick stop over SDO, taking effect at once; if SDO is busy or fails, NMT stop-all (drives stop
+           on leaving OPERATIONAL).
+        """
+        self._stop_gen += 1
         if not self._connected or self.network is None or self.settings.motion != "cia402-pp":
             return
+        self._needs_enable = True
         fallback = False
+        if self._rpdo_lock.acquire(timeout=0.2):
+            try:
+                for d in self.drives:
+                    try:
+                        rpdo = self.nodes[d.node].rpdo[1]
+                        rpdo[0x6040].raw = CW_QUICK_STOP
+                        if d.node in self._counts:
+                            rpdo[0x607A].raw = self._counts[d.node]
+                        rpdo.transmit()
+                    except Exception:
+                        fallback = True
+            finally:
+                self._rpdo_lock.release()
+        else:
+            fallback = True
         for d in self.drives:
             lock = self._sdo_locks[d.node]
             if not lock.acquire(timeout=0.2):
@@ -645,11 +734,11 @@ class CANopenRobot(RobotAdapter):
         node = self.nodes[self.settings.write_back.node]
         return not isinstance(node.object_dictionary[o.index], canopen.objectdictionary.ODVariable)
 
-    def write_tcp(self, tcp: Pose) -> Pose:
+    def write_tcp(self, tcp: Pose) -> Pose | None:
         wb = self.settings.write_back
-        values = self._tcp_values(tcp)
         if wb.mode == "none":
-            return tcp
+            return None  # this cell writes nothing: the run reports written = False
+        values = self._tcp_values(tcp)
         if wb.mode == "sdo":
             for o in wb.objects:
                 raw = values[o.axis] / o.scale
@@ -699,7 +788,7 @@ class CANopenRobot(RobotAdapter):
             return f"written to controller node {wb.node} over SDO (persisting it is the controller's job)"
         if wb.mode == "file":
             return f"written to {wb.path} for the controller to load"
-        return "not written (write_back mode none)"
+        return "write_back mode none: this cell writes nothing"
 
     def close(self) -> None:
         if self.network is not None:

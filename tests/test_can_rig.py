@@ -1,5 +1,5 @@
 """The CAN rig driver against the rig firmware simulator on the virtual bus: SYNC-tied captures,
-own-bus triggering, CAN FD, null times, and rejected frames."""
+own-bus triggering, CAN FD, null times, RIG_ENV status and absence, and rejected frames."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from app.errors import DeviceFault
+from drivers.canopen_sim.nodes import QUICK_STOP
 from tests.can_fixtures import Cell, write_config
 
 pytestmark = pytest.mark.timeout(30)
@@ -43,18 +44,45 @@ def test_frame_trigger_on_its_own_bus(tmp_path, fd):
         c.close()
 
 
-@pytest.mark.parametrize(("fault", "expect_nan"), [("silent_receiver", "column"), ("mute", "all")])
-def test_silent_receiver_or_timeout_gives_null_times_not_an_error(tmp_path, fault, expect_nan):
-    c = _cell(tmp_path, rig={"timeout_margin_s": 0.1,
-                             "simulate": {"faults": [{"fault": fault, "at_capture": 2, "receiver": 1}]}})
+def test_a_silent_receiver_gives_null_times_not_an_error(tmp_path):
+    c = _cell(tmp_path, rig={"simulate": {"faults": [{"fault": "silent_receiver", "at_capture": 2, "receiver": 1}]}})
     try:
         assert np.isfinite(c.rig.capture(4).tof_s).any()
         cap = c.rig.capture(4)
-        if expect_nan == "column":
-            assert np.all(np.isnan(cap.tof_s[:, 1])) and np.isfinite(cap.tof_s[:, 0]).any()
-        else:
-            assert np.all(np.isnan(cap.tof_s)) and np.isnan(cap.temperature_degc)
+        assert np.all(np.isnan(cap.tof_s[:, 1])) and np.isfinite(cap.tof_s[:, 0]).any()
+        assert np.isfinite(cap.temperature_degc)
         assert np.isfinite(c.rig.capture(4).tof_s).any()  # the next capture is clean again
+    finally:
+        c.close()
+
+
+@pytest.mark.parametrize(("fault", "pattern"), [
+    ("mute", r"^rig: no RIG_ENV frame \(id 0x122\) for sequence 2 within \d+ ms \(0 of 16 result frames came\)$"),
+    ("no_env", r"^rig: no RIG_ENV frame \(id 0x122\) for sequence 2 within \d+ ms \(16 of 16 result frames came\)$"),
+    ("temperature_fault", r"^rig: RIG_ENV \(id 0x122\) sequence 2 status bit 0: temperature sensor fault$"),
+    ("refuse_trigger", r"^rig: RIG_ENV \(id 0x122\) sequence 2 status bit 2: trigger refused"),
+])
+def test_a_capture_without_a_usable_rig_env_is_a_fault(tmp_path, fault, pattern):
+    """No RIG_ENV means no temperature (a NaN would poison the capture file); status bits 0 and 2 are faults."""
+    c = _cell(tmp_path, rig={"timeout_margin_s": 0.1, "simulate": {"faults": [{"fault": fault, "at_capture": 2}]}})
+    try:
+        assert np.isfinite(c.rig.capture(4).temperature_degc)
+        with pytest.raises(DeviceFault, match=pattern) as info:
+            c.rig.capture(4)
+        assert "\n" not in str(info.value)
+        assert all(c.sim.nodes[n].state == QUICK_STOP for n in range(1, 7))  # the rig stopped the robot
+        assert np.isfinite(c.rig.capture(4).temperature_degc)  # a later capture is fine again
+    finally:
+        c.close()
+
+
+def test_no_humidity_sensor_gives_humidity_none(tmp_path):
+    c = _cell(tmp_path, rig={"simulate": {"faults": [{"fault": "no_humidity", "at_capture": 1}]}})
+    try:
+        cap = c.rig.capture(4)
+        assert cap.humidity_rh is None
+        assert cap.temperature_degc == pytest.approx(22.5, abs=0.01) and np.isfinite(cap.tof_s).any()
+        assert c.rig.capture(4).humidity_rh == pytest.approx(0.45)
     finally:
         c.close()
 

@@ -54,7 +54,9 @@ FAULT_SIM = {"start_joints_deg": [-0.42, -95.45, 89.01, -83.56, -90.0, -0.42], "
      r"rig: .*RIG_RESULT \(id 0x121\) sequence \d+, expected \d+"),
     ({"rig": {"simulate": {"faults": [{"fault": "malformed", "at_capture": 4}]}}},
      r"rig: .*RIG_RESULT \(id 0x121\) has 5 bytes, expected 8"),
-], ids=["heartbeat", "tpdo", "emcy", "bus-error", "rig-sequence", "rig-malformed"])
+    ({"rig": {"simulate": {"faults": [{"fault": "no_env", "at_capture": 4}]}}},
+     r"^rig: no RIG_ENV frame \(id 0x122\) for sequence \d+ within \d+ ms"),
+], ids=["heartbeat", "tpdo", "emcy", "bus-error", "rig-sequence", "rig-malformed", "rig-no-env"])
 def test_device_faults_stop_save_and_exit_5(tmp_path, overrides, pattern):
     proc, doc = _calibrate(tmp_path, overrides)
     assert proc.returncode == 5, proc.stderr

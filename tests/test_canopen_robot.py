@@ -5,13 +5,19 @@ from __future__ import annotations
 
 import json
 import math
+import struct
+import threading
 import time
 
+import can
 import numpy as np
 import pytest
 
 from app.errors import DeviceFault, InputError
 from app.geometry import pose_from_mm_rpy
+from app.motion_timing import trapezoid_duration
+from drivers.base import AdapterContext, WallClock
+from drivers.canopen_robot import CANopenRobot, CANopenRobotSettings
 from drivers.canopen_sim.nodes import FAULT, OPERATION_ENABLED, QUICK_STOP
 from tests.can_fixtures import Cell, write_config
 
@@ -29,60 +35,116 @@ def cell(request, tmp_path):
     c.close()
 
 
-def test_connect_reads_the_start_joints_and_samples_quickly(cell):
+def test_connect_reads_the_start_joints(cell):
     start = np.radians(cell.config.robot.simulate.start_joints_deg)
     reading = cell.robot.read_joints()
     assert np.allclose(reading.q_rad, start, atol=math.radians(0.002))
     assert np.allclose(reading.q_rad, cell.sim.true_q(), atol=4e-5)  # one count of the coarsest joint
-    times = []
-    for _ in range(30):
-        t = time.perf_counter()
-        cell.robot.read_joints()
-        times.append(time.perf_counter() - t)
-    assert np.median(times) < 0.02  # SYNC → six TPDO1 + six TPDO2, in-process
-    assert cell.robot.is_steady()
+    assert cell.robot.is_steady()  # SYNC latency: scripts/bench/canopen_sync.py
 
 
 def test_pp_move_starts_together_and_arrives_together(cell):
-    robot = cell.robot
+    robot, sim = cell.robot, cell.sim
     q0 = robot.read_joints().q_rad
     target = q0 + np.radians([20, -10, 15, 5, -30, 40])
-    arrivals = {}
-    original = robot.sync_sample
-
-    def watching(*args, **kwargs):
-        reading = original(*args, **kwargs)
-        for node, sw in robot._status.items():
-            if sw & 0x1000:
-                arrivals.setdefault(node, None)
-            elif node in arrivals and arrivals[node] is None and sw & 0x0400:
-                arrivals[node] = time.monotonic()
-        return reading
-
-    robot.sync_sample = watching
     robot.move_joints(target, SPEED, ACCEL)
-    robot.sync_sample = original
     assert np.allclose(robot.read_joints().q_rad, target, atol=math.radians(0.003))
-    assert np.allclose(cell.sim.true_q(), target, atol=math.radians(0.003))
-    done = [t for t in arrivals.values() if t is not None]
-    assert len(done) == 6 and max(done) - min(done) < 0.05  # scaled profiles: one arrival
-    assert all(cell.sim.nodes[n].state == OPERATION_ENABLED for n in range(1, 7))
+    assert np.allclose(sim.true_q(), target, atol=math.radians(0.003))
+    moves = [sim.nodes[n].moves[-1] for n in range(1, 7)]
+    assert moves[0].sync is not None and {m.sync for m in moves} == {moves[0].sync}  # one SYNC started all
+    # the profiles the host wrote over SDO plan one duration for every joint...
+    planned = []
+    for n, joint, dq in zip(range(1, 7), robot.settings.joints, np.abs(target - q0), strict=True):
+        sdo = sim.nodes[n].local.sdo
+        v, a, d = (sdo[i].raw for i in (0x6081, 0x6083, 0x6084))
+        assert a == d
+        planned.append(trapezoid_duration(dq * joint.counts_per_rad, v, a))
+    assert max(planned) - min(planned) < 1e-3 * max(planned)
+    # ...and the simulated drives ran them so: the profiles' own durations, in simulated time
+    ran = [m.end - m.start for m in moves]
+    assert max(ran) - min(ran) < 1e-3 * max(ran)
+    assert ran[0] == pytest.approx(max(planned), rel=1e-3)
+    assert all(sim.nodes[n].state == OPERATION_ENABLED for n in range(1, 7))
 
 
-def test_stop_is_safe_any_time_and_quick_stops_the_drives(cell):
-    robot = cell.robot
+def _move_on_thread(robot, target) -> tuple[threading.Thread, dict]:
+    out: dict = {}
+
+    def move():
+        try:
+            robot.move_joints(target, SPEED, ACCEL)
+        except DeviceFault as exc:
+            out["fault"] = exc
+
+    thread = threading.Thread(target=move, daemon=True)
+    thread.start()
+    return thread, out
+
+
+def _until_steady(robot) -> np.ndarray:
+    """SYNC (as the rig would) until every joint is at rest; the joints then."""
+    for _ in range(2000):
+        reading = robot.read_joints()
+        if robot.is_steady():
+            return reading.q_rad
+    raise AssertionError("the arm never came to rest")
+
+
+def test_stop_during_a_move_ends_it_at_once_and_the_drives_stay_stopped(cell):
+    robot, sim = cell.robot, cell.sim
     robot.stop()
-    robot.stop()
+    robot.stop()  # idle, twice: harmless; the next move re-enables the drives
     q0 = robot.read_joints().q_rad
-    cell.sim.inject_later(0.05, "bus_error", count=0)  # no-op timer: exercises cancellation in close
-    import threading
+    target = q0 + np.radians(60)
+    sim.motion_started.clear()
+    thread, out = _move_on_thread(robot, target)
+    assert sim.motion_started.wait(10), "the drives never started"
+    robot.stop()
+    thread.join(timeout=2.0)  # at once, not at the move's deadline (~4 s here)
+    assert not thread.is_alive()
+    assert "quick stop before arrival" in str(out.get("fault")) and "\n" not in str(out["fault"])
+    q_stop = _until_steady(robot)
+    for _ in range(5):  # later SYNCs (the rig's, say) actuate nothing that moves the arm again
+        robot.read_joints()
+    assert np.allclose(robot.read_joints().q_rad, q_stop, atol=1e-6)
+    assert all(sim.nodes[n].state == QUICK_STOP for n in range(1, 7))
+    assert not np.allclose(sim.true_q(), target, atol=0.01)
+    robot.move_joints(q0, SPEED, ACCEL)  # a new move after the stop re-enables and moves
+    assert np.allclose(sim.true_q(), q0, atol=math.radians(0.003))
 
-    threading.Timer(0.08, robot.stop).start()
-    with pytest.raises(DeviceFault, match=r"target not reached|drive fault"):
-        robot.settings = robot.settings.model_copy(update={"move_timeout_margin_s": 0.3})
-        robot.move_joints(q0 + np.radians(60), SPEED, ACCEL)
-    assert all(cell.sim.nodes[n].state == QUICK_STOP for n in range(1, 7))
-    assert not np.allclose(cell.sim.true_q(), q0 + np.radians(60), atol=0.01)
+
+def test_a_buffered_rpdo_cannot_re_enable_a_quick_stopped_drive(cell):
+    """A synchronous RPDO1 a drive still holds (enable + new set-point, sent just before the stop) is
+    actuated on the next SYNC. With quick stop option code 6 the drive stays in QUICK STOP ACTIVE, where
+    that controlword would enable it again; stop() sends its own RPDO1 (quick stop) that replaces it."""
+    robot, sim = cell.robot, cell.sim
+    assert all(d.quick_stop_option() == 6 for d in sim.drives())
+    q0 = robot.read_joints().q_rad
+    started = [len(sim.nodes[n].moves) for n in range(1, 7)]
+    with can.Bus(interface="virtual", channel=robot.channel) as host_side:  # the RPDOs of the move before
+        for n in range(1, 7):
+            far = round(sim.axes[n - 1].counts(q0[n - 1] + math.radians(90)))
+            host_side.send(can.Message(arbitration_id=0x200 + n, is_extended_id=False,
+                                       data=struct.pack("<Hi", 0x3F, far)))
+    robot.stop()
+    for _ in range(3):
+        robot.read_joints()  # SYNCs: each drive actuates the RPDO it holds
+    assert all(sim.nodes[n].state == QUICK_STOP for n in range(1, 7))
+    assert [len(sim.nodes[n].moves) for n in range(1, 7)] == started  # no new set-point taken
+    assert np.allclose(robot.read_joints().q_rad, q0, atol=1e-6)
+
+
+def test_abort_ends_a_pp_move_at_once_and_stops_the_drives(cell):
+    robot, sim = cell.robot, cell.sim
+    q0 = robot.read_joints().q_rad
+    sim.motion_started.clear()
+    thread, out = _move_on_thread(robot, q0 + np.radians(60))
+    assert sim.motion_started.wait(10), "the drives never started"
+    cell.context.cancel.set()  # the operator's Abort (the run then calls stop() as well)
+    thread.join(timeout=2.0)
+    assert not thread.is_alive()
+    assert "move aborted by the operator" in str(out.get("fault"))
+    assert all(sim.nodes[n].state == QUICK_STOP for n in range(1, 7))
 
 
 @pytest.mark.parametrize(("fault", "node", "pattern"), [
@@ -156,6 +218,20 @@ def test_external_motion_times_out_when_nobody_moves_the_arm(cell):
         cell.robot.move_joints(q0 + np.radians(10), SPEED, ACCEL)
 
 
+@pytest.mark.parametrize("cell", [{"robot": {"motion": "external", "joints": ENCODERS,
+                                             "external": {"timeout_s": 600}}}], indirect=True)
+def test_abort_ends_the_wait_for_an_external_move_at_once(cell):
+    robot = cell.robot
+    prompted = threading.Event()
+    robot.prompt = lambda q: prompted.set()  # nobody moves the arm: without an abort, a 600 s wait
+    thread, out = _move_on_thread(robot, robot.read_joints().q_rad + np.radians(10))
+    assert prompted.wait(10)
+    cell.context.cancel.set()
+    thread.join(timeout=2.0)
+    assert not thread.is_alive()
+    assert "motion external: waiting for the arm at the target aborted" in str(out.get("fault"))
+
+
 def test_write_back_over_sdo_reads_back(cell):
     tcp = pose_from_mm_rpy([1.25, -2.5, 181.75], [0.5, -0.25, 10.0])
     back = cell.robot.write_tcp(tcp)
@@ -179,3 +255,11 @@ def test_write_back_to_a_file_in_the_documented_format(tmp_path):
         assert np.allclose(back.translation_m, tcp.translation_m)
     finally:
         c.close()
+
+
+def test_write_back_none_writes_nothing():
+    settings = CANopenRobotSettings.model_validate({
+        "type": "canopen", "model": "ur5e", "joints": [{"node": 1}], "write_back": {"mode": "none"}})
+    robot = CANopenRobot(settings, AdapterContext(WallClock()))  # no bus needed: nothing goes to it
+    assert robot.write_tcp(pose_from_mm_rpy([1, 2, 180], [0, 0, 0])) is None
+    assert "writes nothing" in robot.describe_write()

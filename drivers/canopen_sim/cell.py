@@ -15,9 +15,11 @@ from dataclasses import dataclass
 import can
 import canopen
 import numpy as np
+from canopen import objectdictionary as od
+from canopen.objectdictionary import datatypes as dt
 
 from drivers.canopen_od import controller_od, generic_od
-from drivers.canopen_sim.nodes import SimAxis, SimController, SimDrive, SimEncoder, monotonic_scaled
+from drivers.canopen_sim.nodes import MoveRecord, SimAxis, SimController, SimDrive, SimEncoder, monotonic_scaled
 
 
 @dataclass(frozen=True)
@@ -44,7 +46,8 @@ class SimCell:
     """The drives, encoders and controller of one simulated cell, running until ``close``."""
 
     def __init__(self, channel: str, axes: list[AxisSpec], heartbeat_ms: int = 0, time_scale: float = 1.0,
-                 controller: tuple[int, list[tuple[int, int, str]]] | None = None, fd: bool = False):
+                 controller: tuple[int, list[tuple[int, int, str]]] | None = None, fd: bool = False,
+                 quick_stop_option: int = 6):
         self.channel = channel
         self.axes = axes
         self.now = monotonic_scaled(time_scale)
@@ -57,6 +60,8 @@ class SimCell:
         self.nodes: dict[int, SimAxis] = {}
         self._timers: list[threading.Timer] = []
         self._closed = False
+        #: set whenever a drive takes a new set-point and starts moving (tests wait on it)
+        self.motion_started = threading.Event()
         for spec in axes:
             dictionary = generic_od(spec.profile, spec.node_id)
             if spec.vendor_id is not None:
@@ -64,15 +69,25 @@ class SimCell:
             if spec.product_code is not None:
                 dictionary[0x1018][2].default = spec.product_code
             dictionary[0x1017].default = heartbeat_ms
+            if spec.profile == "cia402":  # the drive's own setting; the host never writes it
+                dictionary.add_object(_quick_stop_option_code(quick_stop_option))
             cls = SimDrive if spec.profile == "cia402" else SimEncoder
-            self.nodes[spec.node_id] = cls(self.network, spec.node_id, dictionary, self.now,
-                                           spec.counts(spec.start_rad))
+            node = cls(self.network, spec.node_id, dictionary, self.now, spec.counts(spec.start_rad))
+            if isinstance(node, SimDrive):
+                node.on_move_start = self._on_move_start
+            self.nodes[spec.node_id] = node
         self.controller: SimController | None = None
         if controller is not None:
             node_id, objects = controller
             self.controller = SimController(self.network, node_id, controller_od(node_id, objects), self.now)
         for node in self.all_nodes():
             node.power_on()
+
+    def _on_move_start(self, record: MoveRecord) -> None:
+        self.motion_started.set()
+
+    def drives(self) -> list[SimDrive]:
+        return [n for n in self.nodes.values() if isinstance(n, SimDrive)]
 
     def all_nodes(self):
         yield from self.nodes.values()
@@ -126,3 +141,11 @@ class SimCell:
         for node in self.all_nodes():
             node.local.nmt.stop_heartbeat()
         self.network.disconnect()
+
+
+def _quick_stop_option_code(value: int) -> od.ODVariable:
+    var = od.ODVariable("Quick stop option code", 0x605A, 0)
+    var.data_type = dt.INTEGER16
+    var.access_type = "rw"
+    var.default = value
+    return var

@@ -6,6 +6,12 @@ received RPDOs, or send a boot-up after an NMT reset; ``SimNode`` does those its
 communication and mapping records from the node's own data store, as a real device would.
 All callbacks run on the simulator network's receive thread; motion state is guarded by a lock because
 the rig firmware and the scripted mover read positions from other threads.
+
+A drive honours its quick stop option code (0x605A) as CiA 402 describes: 1-4 brake (slow-down or quick
+stop ramp) and then fall to SWITCH ON DISABLED; 5-8 brake and stay in QUICK STOP ACTIVE, from where an
+"enable operation" controlword (transition 16) enables the drive again, whether it comes by SDO or in a
+synchronous RPDO actuated by a later SYNC. Each new set-point is logged (``moves``) with the SYNC that
+actuated it and the profile's own start and end in simulated time.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import canopen
 from canopen import objectdictionary as od
@@ -44,6 +51,7 @@ class SimNode:
         self._rpdo_subscribed: dict[int, int] = {}  # cob id → PDO number (0-based)
         self._rpdo_pending: dict[int, bytes] = {}  # PDO number → data awaiting the next SYNC
         self._sync_count = 0
+        self.actuating_sync: int | None = None  # the SYNC (its counter) whose RPDOs are being actuated now
         # fault injection
         self.heartbeat_stopped = False
         self.tpdo_muted = False
@@ -62,12 +70,12 @@ class SimNode:
         nmt.stop_heartbeat()
         self.local.data_store = {k: v for k, v in self.local.data_store.items() if not 0x1000 <= k < 0x2000}
         self._unsubscribe_rpdos()
-        self.network.send_message(0x700 + self.id, [0])  # boot-up
-        nmt._state = 127
-        if not self.heartbeat_stopped:
-            hb = self.local.sdo[0x1017].raw
-            if hb:
-                nmt.start_heartbeat(hb)
+        # canopen's public NMT state setter does the boot: entering INITIALISING sends the boot-up message,
+        # and INITIALISING → PRE-OPERATIONAL starts the heartbeat at 0x1017 (now the default again)
+        nmt.state = "INITIALISING"
+        nmt.state = "PRE-OPERATIONAL"
+        if self.heartbeat_stopped:
+            nmt.stop_heartbeat()
 
     def _on_nmt(self, can_id: int, data: bytes, timestamp: float) -> None:
         cmd, target = data[0], data[1]
@@ -152,11 +160,16 @@ class SimNode:
         cfg = self._pdo_config(0x1400 + n, 0x1600 + n)
         if cfg is None:
             return
-        offset = 0
+        offset, deferred = 0, []
         for index, sub, bits in cfg[2]:
             size = bits // 8
-            self.local.set_data(index, sub, data[offset:offset + size])
+            if index == 0x6040:  # the controlword acts on the PDO's other set-points: take them first
+                deferred.append((index, sub, data[offset:offset + size]))
+            else:
+                self.local.set_data(index, sub, data[offset:offset + size])
             offset += size
+        for index, sub, chunk in deferred:
+            self.local.set_data(index, sub, chunk)
 
     def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
         if self.local.nmt.state != OPERATIONAL:
@@ -171,8 +184,12 @@ class SimNode:
                 payload = b"".join(self.local.get_data(i, s)[: b // 8] for i, s, b in cfg[2])
                 frames.append((cfg[0], payload))
             pending, self._rpdo_pending = self._rpdo_pending, {}
-            for n, payload in sorted(pending.items()):
-                self._apply_rpdo(n, payload)
+            self.actuating_sync = data[0] if data else self._sync_count
+            try:
+                for n, payload in sorted(pending.items()):
+                    self._apply_rpdo(n, payload)
+            finally:
+                self.actuating_sync = None
         if self.tpdo_muted:
             return
         for cob, payload in frames:
@@ -207,6 +224,16 @@ class SimAxis(SimNode):
             self.profile = Decelerate(p, v, decel, t) if v else Hold(p)
 
 
+@dataclass(frozen=True)
+class MoveRecord:
+    """One set-point a drive took: the SYNC that actuated it (None: by SDO) and its profile, sim time."""
+
+    sync: int | None
+    start: float
+    end: float
+    target: float
+
+
 # CiA 402 states and their statusword bits (bits 0-3, 5, 6)
 SWITCH_ON_DISABLED, READY, SWITCHED_ON, OPERATION_ENABLED, QUICK_STOP, FAULT = (
     "SWITCH ON DISABLED", "READY TO SWITCH ON", "SWITCHED ON", "OPERATION ENABLED", "QUICK STOP ACTIVE", "FAULT")
@@ -220,15 +247,43 @@ class SimDrive(SimAxis):
 
     def __init__(self, network, node_id, dictionary, now, start_counts: float = 0.0):
         super().__init__(network, node_id, dictionary, now, start_counts)
-        self.state = SWITCH_ON_DISABLED
+        self._state = SWITCH_ON_DISABLED
+        self._disable_when_stopped = False  # quick stop option 1-4: SWITCH ON DISABLED once at rest
         self.controlword = 0
         self.mode = 0
         self.error_code = 0
         self.setpoint_ack = False
+        self.moves: list[MoveRecord] = []
+        self.on_move_start: Callable[[MoveRecord], None] | None = None
+
+    @property
+    def state(self) -> str:
+        with self.lock:
+            if self._state == QUICK_STOP and self._disable_when_stopped and self.profile.done(self.now()):
+                self._state = SWITCH_ON_DISABLED  # transition 12: the quick stop has ended
+            return self._state
+
+    @state.setter
+    def state(self, value: str) -> None:
+        with self.lock:
+            self._state = value
+            self._disable_when_stopped = False
 
     def _decel(self) -> float:
         qs = self.local.sdo[0x6085].raw or self.local.sdo[0x6084].raw
         return float(qs or 1e6)
+
+    def quick_stop_option(self) -> int:
+        return int(self.local.sdo[0x605A].raw) if 0x605A in self.local.object_dictionary else 2
+
+    def _quick_stop(self) -> None:
+        """Transition 11 (OPERATION ENABLED → QUICK STOP ACTIVE), braking as 0x605A says."""
+        option = self.quick_stop_option()
+        slow_down = option in (1, 5)
+        decel = float(self.local.sdo[0x6084].raw or 1e6) if slow_down else self._decel()
+        self.brake(decel)
+        self.state = QUICK_STOP
+        self._disable_when_stopped = option <= 4
 
     def read_value(self, index, subindex):
         if index == 0x6064:
@@ -270,19 +325,20 @@ class SimDrive(SimAxis):
             self.state = SWITCH_ON_DISABLED
         elif cw & 0x06 == 0x02:  # quick stop
             if self.state == OPERATION_ENABLED:
-                self.brake(self._decel())
-                self.state = QUICK_STOP
+                self._quick_stop()
             elif self.state != QUICK_STOP:
                 self.state = SWITCH_ON_DISABLED
+        elif self.state == QUICK_STOP:  # only enable operation (option 5-8) leaves it, besides disable voltage
+            if cw & 0x0F == 0x0F and self.quick_stop_option() >= 5:
+                self.state = OPERATION_ENABLED  # transition 16
+                self._profile_position(cw, old)
         elif cw & 0x0F == 0x06:
             self._leave_enabled()
             self.state = READY
         elif cw & 0x0F == 0x07 and self.state in (READY, SWITCHED_ON, OPERATION_ENABLED):
             self._leave_enabled()
             self.state = SWITCHED_ON
-        elif cw & 0x0F == 0x0F and self.state in (SWITCHED_ON, OPERATION_ENABLED, QUICK_STOP):
-            if self.state == QUICK_STOP:
-                return  # leaving quick stop needs a shutdown first, as in the standard's default
+        elif cw & 0x0F == 0x0F and self.state in (SWITCHED_ON, OPERATION_ENABLED):
             self.state = OPERATION_ENABLED
             self._profile_position(cw, old)
 
@@ -306,7 +362,11 @@ class SimDrive(SimAxis):
                 t = self.now()
                 p, _ = self.profile.at(t)
                 self.profile = Trapezoid(p, target, max(v, 1.0), max(a, 1.0), max(d, 1.0), t)
+                record = MoveRecord(self.actuating_sync, t, t + self.profile.duration, target)
+                self.moves.append(record)
             self.setpoint_ack = True
+            if self.on_move_start is not None:
+                self.on_move_start(record)
         elif not cw & 0x10:
             self.setpoint_ack = False
 

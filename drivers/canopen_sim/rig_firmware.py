@@ -24,6 +24,8 @@ from drivers.rig_protocol import (
     RESULT,
     RESULT_FD,
     STATUS_BUSY,
+    STATUS_NO_HUMIDITY,
+    STATUS_TEMP_FAULT,
     TRIGGER,
     RigFrames,
 )
@@ -35,7 +37,9 @@ SYNC_ID = 0x80
 class RigFault:
     """A fault the firmware plays at capture ``at_capture`` (1-based) and, if ``persist``, after it."""
 
-    fault: str  # out_of_sequence | malformed | silent_receiver | mute
+    #: out_of_sequence | malformed | silent_receiver | mute (nothing at all) | no_env (results, no RIG_ENV) |
+    #: temperature_fault (RIG_ENV status bit 0) | no_humidity (bit 1) | refuse_trigger (bit 2, no results)
+    fault: str
     at_capture: int = 1
     receiver: int = 0
     persist: bool = False
@@ -103,6 +107,9 @@ class RigFirmware(can.Listener):
         self.captures += 1
         if self._active("mute"):
             return
+        if self._active("refuse_trigger"):
+            self._send(ENV, SEQ=seq, STATUS=STATUS_BUSY, TEMPERATURE=0.0, HUMIDITY=0.0, RESULTS=0)
+            return
         pose = self.pose_source()
         sim = simulate_tof(pose.rotation[None], pose.translation_m[None], self.receivers_m, self.truth, bursts,
                            self.rng)
@@ -131,9 +138,16 @@ class RigFirmware(can.Listener):
                                           TOF_NS=int(tof_ns[b, j]))
                 self._raw(self.frames.frame_id(RESULT), data[:5] if malformed else data)
                 sent += 1
+        if self._active("no_env"):
+            return
         temp = float(sim.reported_temperature_degc[0])
-        self._send(ENV, SEQ=out_seq, STATUS=0, TEMPERATURE=round(temp, 2),
-                   HUMIDITY=round(self.truth.humidity_rh * 100, 2), RESULTS=sent)
+        humidity = round(self.truth.humidity_rh * 100, 2)
+        status = 0
+        if self._active("temperature_fault"):
+            status, temp = status | STATUS_TEMP_FAULT, 0.0
+        if self._active("no_humidity"):
+            status, humidity = status | STATUS_NO_HUMIDITY, 0.0
+        self._send(ENV, SEQ=out_seq, STATUS=status, TEMPERATURE=round(temp, 2), HUMIDITY=humidity, RESULTS=sent)
 
     def _send(self, name: str, **signals) -> None:
         self._raw(self.frames.frame_id(name), self.frames.encode(name, **signals), fd=(name == RESULT_FD))
