@@ -53,11 +53,16 @@ class WallClock(Clock):
 
 
 class SimClock(Clock):
-    """Simulated time: ``sleep`` advances it at once, so a mock run takes seconds of cell time in ms."""
+    """Simulated time: ``sleep`` advances it at once, so a mock run takes seconds of cell time in ms.
 
-    def __init__(self, start: float = 0.0):
+    ``realtime_factor`` > 0 also waits that fraction of the simulated time in wall time, so that a person
+    watching the cell screen sees the run progress (1.0 is real time).
+    """
+
+    def __init__(self, start: float = 0.0, realtime_factor: float = 0.0):
         self._t = start
         self._lock = threading.Lock()
+        self.realtime_factor = realtime_factor
 
     def now(self) -> float:
         with self._lock:
@@ -66,6 +71,8 @@ class SimClock(Clock):
     def sleep(self, seconds: float) -> None:
         with self._lock:
             self._t += max(seconds, 0.0)
+        if self.realtime_factor > 0 and seconds > 0:
+            time.sleep(seconds * self.realtime_factor)
 
 
 # ----------------------------------------------------------------------------------------------- robots

@@ -28,6 +28,7 @@ class MockRobotSettings(RobotSettings):
     ring_time_constant_s: float = Field(default=0.06, gt=0)
     fault_at_move: int | None = None  # raise a device fault on this move (1-based), for tests
     hang_at_move: int | None = None  # block forever on this move (a crash test kills the process)
+    realtime_factor: float = Field(default=0.0, ge=0, le=1)  # > 0: also wait this share of cell time (demos)
     event_log: str | None = None  # append what the controller was told (connect, move, stop, ...) to this file
 
 
@@ -36,7 +37,7 @@ class MockRobot(RobotAdapter):
 
     def __init__(self, settings: MockRobotSettings, context: AdapterContext):
         self.settings = settings
-        self._clock = context.clock if isinstance(context.clock, SimClock) else SimClock()
+        self._clock = SimClock(realtime_factor=settings.realtime_factor)
         self.arm = build_model(settings.kinematics_spec(), joint_limits_rad=settings.joint_limits_rad())
         q0 = np.radians(np.asarray(settings.start_joints_deg, float))
         if len(q0) != self.arm.dof:
