@@ -185,7 +185,7 @@ def _jacobians(ctx: PlanContext, poses: list[PlannedPose]) -> np.ndarray:
 def prior_information(m: int, speed_rel_sigma: float = 0.004) -> np.ndarray:
     opts = BundleOptions()
     sig = np.concatenate([
-        np.full(3, 0.2), np.full(3, 0.2), np.full(3, opts.rig_rotation_prior_rad), [speed_rel_sigma],
+        np.full(3, 10.0), np.full(3, 10.0), np.full(3, opts.rig_rotation_prior_rad), [speed_rel_sigma],
         np.full(m, opts.latency_prior_s),
     ])
     return np.diag(1.0 / sig**2)

@@ -309,41 +309,51 @@ def _plan_context(s: _Session, q_start: np.ndarray, rig: Pose, emitter: np.ndarr
     )
 
 
-def _locate_tip(s: _Session, sample: Sample, where: str) -> np.ndarray:
+def _tip_in_rig(s: _Session, sample: Sample) -> np.ndarray:
+    """The tip trilaterated in the rig frame from one sample (NaN where too few receivers heard it)."""
     cap = s.writer.capture
     speed = cap.speed_of_sound.speed(sample.temperature_degc, sample.humidity_rh)
-    tof = burst_median(sample.tof_s)
-    tip = multilaterate((tof * speed)[None], cap.receivers_m)[0]
-    if not np.all(np.isfinite(tip)):
-        heard = int(np.isfinite(tof).sum())
-        raise DegenerateError(
-            f"locate: {where}, only {heard} of {len(tof)} receivers heard the tool; put the tool tip above the "
-            "plate, pointing at it, and start again"
-        )
-    return tip
+    return multilaterate((burst_median(sample.tof_s) * speed)[None], cap.receivers_m)[0]
+
+
+def _locate_capture(s: _Session, where: str) -> tuple[Sample, np.ndarray]:
+    """A locate capture the tip can be trilaterated from; a capture missing echoes is retaken.
+
+    Every capture is kept in the file (the solver uses whatever echoes it has); only after
+    ``max_retakes`` retakes with too few receivers hearing the tool does the run give up.
+    """
+    heard = 0
+    for _ in range(s.cfg.motion.max_retakes + 1):
+        sample = s.capture("locate")
+        if sample is None:
+            raise DeviceFault(f"robot: the arm kept moving during the locate capture {where}")
+        s.save(sample)
+        tip = _tip_in_rig(s, sample)
+        if np.all(np.isfinite(tip)):
+            return sample, tip
+        heard = int(np.isfinite(burst_median(sample.tof_s)).sum())
+        s.retakes += 1
+    raise DegenerateError(
+        f"locate: {where}, only {heard} of {s.cfg.receivers_m.shape[0]} receivers heard the tool; put the tool tip "
+        "above the plate, pointing at it, and start again"
+    )
 
 
 def _locate(s: _Session) -> Pose:
     """Capture at the start pose and after three short translations; estimate the rig pose."""
     s.progress("locate", 0, 0, "locating the tool over the plate")
-    first = s.capture("locate")
-    if first is None:
-        raise DeviceFault("robot: the arm kept moving during the locate capture")
-    s.save(first)
+    first, tip = _locate_capture(s, "at the start pose")
     start_flange = s.flange_of(first)  # the controller's own kinematics where it has them
-    flange_positions = [s.flange_of(first).translation_m]
-    tips = [_locate_tip(s, first, "at the start pose")]
+    flange_positions = [start_flange.translation_m]
+    tips = [tip]
     ctx = _plan_context(s, s.q_start, Pose.identity(), s.emitter_m)
     for pose in locate_poses(ctx):
         if s.move(pose.q_rad, s.emitter_m, None, "locate") is not None:
             continue
         s.settle()
-        sample = s.capture("locate")
-        if sample is None:
-            continue
-        s.save(sample)
+        sample, tip = _locate_capture(s, "after a locate move")
         flange_positions.append(s.flange_of(sample).translation_m)
-        tips.append(_locate_tip(s, sample, "after a locate move"))
+        tips.append(tip)
     if len(tips) < 3:
         raise DegenerateError("locate: the arm could not make the short locate moves from the start pose")
     return rig_from_locate(np.array(flange_positions), np.array(tips), start_flange, s.emitter_m)

@@ -204,11 +204,13 @@ def test_a_poor_nominal_tcp_is_corrected_by_replanning(make_config):
 
 @pytest.mark.filterwarnings("error")
 def test_a_receiver_silent_in_a_holdout_pose_prints_no_warning(make_config):
-    path = make_config({"simulation": {"seed": 5}, "plan": {"seed": 5}})  # seed 5 drops a whole receiver there
+    # one burst and many dropouts: some receiver surely hears nothing in some hold-out pose
+    path = make_config({"rig": {"bursts": 1}, "simulation": {"dropout_rate": 0.15, "seed": 2}})
     out = calibrate(load_config(path))
-    assert out.exit_code == 0
+    assert out.exit_code in (0, 4), out.message  # solved (the gates may well fail on such data)
     holdouts = [s for s in read_capture(out.capture_file).samples if s.extra["purpose"] == "holdout"]
     assert any(np.all(np.isnan(s.tof_s), axis=0).any() for s in holdouts)  # the case this test is about
+    assert out.retakes >= 1  # and a locate capture with too few echoes was retaken, not fatal
 
 
 def test_motion_uses_the_configured_speed_and_acceleration(make_config, tmp_path):
