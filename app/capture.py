@@ -61,6 +61,12 @@ class Capture:
     def n_receivers(self) -> int:
         return len(self.receivers_m)
 
+    @property
+    def emitter_offset_m(self) -> np.ndarray:
+        """TCP minus emitter in flange axes: tcpcal's ``tool.emitter_offset_mm`` extension (checked on read)."""
+        tool = self.extra.get("tool") or {}
+        return np.asarray(tool.get("emitter_offset_mm", [0.0, 0.0, 0.0]), float) * MM
+
 
 def utc_now() -> str:
     return datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
@@ -137,6 +143,12 @@ def parse_capture(doc, source: str = "<capture>", base_dir: Path | None = None) 
         raise r.fail("samples", "missing or not a list")
     dof = _dof(kin)
     samples = [_sample(r, s, i, len(receivers), kin is not None, dof) for i, s in enumerate(samples_doc)]
+    tool = doc.get("tool")
+    if tool is not None:  # tcpcal's own extension: the solvers find the emitter, the TCP is offset from it
+        if not isinstance(tool, dict):
+            raise r.fail("tool", "expected an object")
+        if "emitter_offset_mm" in tool:
+            r.vector(tool["emitter_offset_mm"], "tool.emitter_offset_mm", 3)
     created = doc.get("created_utc", "")
     return Capture(
         receivers_m=receivers,

@@ -12,7 +12,6 @@ import numpy as np
 
 from app.capture import read_capture
 from app.errors import InputError, QualityError, TcpcalError
-from app.geometry import MM
 from app.quality import Gates, all_passed, check_result, failed_summary
 from app.report import print_solve
 from app.solvers import DEFAULT_METHOD, SOLVERS, get_solver
@@ -50,7 +49,7 @@ def solve(capture_file: str, method: str, as_json: bool, max_sigma_mm: float, ma
         result = get_solver(method)(obs)
     except InputError as exc:  # the solver cannot use this rig: name the file too
         raise InputError(f"{capture_file}: {exc}") from None
-    offset = _emitter_offset_m(capture, capture_file)
+    offset = capture.emitter_offset_m
     if np.any(offset):  # the solvers find the emitter; the TCP is that plus the tool's offset
         result = replace(result, tcp_m=result.tcp_m + offset)
     gates = Gates(max_sigma_mm=max_sigma_mm, max_residual_rms_s=max_residual_rms_s)
@@ -62,17 +61,6 @@ def solve(capture_file: str, method: str, as_json: bool, max_sigma_mm: float, ma
     if not all_passed(checks):
         raise QualityError(
             f"{capture_file}: solved, but the result failed its quality checks: {failed_summary(checks)}")
-
-
-def _emitter_offset_m(capture, source: str) -> np.ndarray:
-    """``tool.emitter_offset_mm``, the extension tcpcal writes into its captures (TCP minus emitter)."""
-    tool = capture.extra.get("tool") or {}
-    value = tool.get("emitter_offset_mm", [0.0, 0.0, 0.0]) if isinstance(tool, dict) else None
-    ok = isinstance(value, list) and len(value) == 3 and all(
-        isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v) for v in value)
-    if not ok:
-        raise InputError(f"{source}: tool.emitter_offset_mm: expected a list of 3 numbers, got {value!r}")
-    return np.asarray(value, float) * MM
 
 
 def _config_option(f):

@@ -75,6 +75,12 @@ def multilaterate(distances_m: np.ndarray, receivers_m: np.ndarray) -> np.ndarra
     return out
 
 
+def tip_from_bursts(tof_s: np.ndarray, speed_mps: float, receivers_m: np.ndarray,
+                    latency_s: np.ndarray | float = 0.0) -> np.ndarray:
+    """The tip in the rig frame from one sample's bursts (k, m); NaN where too few receivers heard it."""
+    return multilaterate(((burst_median(tof_s) - latency_s) * speed_mps)[None], receivers_m)[0]
+
+
 def burst_median(tof_s: np.ndarray, axis: int = 0) -> np.ndarray:
     """Median over bursts per receiver, robust to a cycle skip; NaN where a receiver never heard."""
     with warnings.catch_warnings():

@@ -26,12 +26,12 @@ from app.kinematics import build_model
 from app.motion_timing import trapezoid_duration
 from app.planner import PlanContext, PlannedPose, locate_poses, plan_poses, replan, rig_from_locate
 from app.quality import GateCheck, all_passed, check_result, failed_summary
-from app.ranging import burst_median, multilaterate
+from app.ranging import burst_median, tip_from_bursts
 from app.safety import SafetyLimits, path_violation
 from app.solvers import get_solver
 from app.solvers.observations import observations_from_capture
 from app.solvers.result import SolveResult
-from drivers.base import AdapterContext, RigAdapter, RobotAdapter, SimClock, WallClock
+from drivers.base import AdapterContext, RigAdapter, RobotAdapter, WallClock
 
 EXIT_INTERRUPTED = 130
 SETTLE_POLL_S = 0.02
@@ -139,8 +139,8 @@ class _Session:
         self.control = control
         self.timing = Timing()
         self.limits = SafetyLimits.from_config(self.cfg)
-        clock = SimClock() if self.cfg.robot.type == "mock" else WallClock()
-        self.context = AdapterContext(clock=clock, simulation=self.cfg.simulation,
+        # a simulated arm keeps its own simulated clock; everything else runs on wall time
+        self.context = AdapterContext(clock=WallClock(), simulation=self.cfg.simulation,
                                       extras={"config": self.cfg, "kinematics": loaded.kinematics},
                                       cancel=control.cancel)
         self.robot: RobotAdapter = loaded.robot_class(self.cfg.robot, self.context)
@@ -242,7 +242,7 @@ class _Session:
                 self.retakes += 1  # the arm moved during the capture: retake
                 continue
             temp = cap.temperature_degc
-            if self.cfg.rig.temperature.source == "fixed" and self.cfg.rig.temperature.fixed_degc is not None:
+            if self.cfg.rig.temperature.source == "fixed":  # the config requires fixed_degc then
                 temp = self.cfg.rig.temperature.fixed_degc
             return Sample(
                 tof_s=np.asarray(cap.tof_s, float), temperature_degc=float(temp), joints_rad=reading.q_rad,
@@ -278,15 +278,13 @@ class _Session:
     def holdout_errors(self, result: SolveResult) -> list[float]:
         """Predicted tip (flange ∘ solved emitter) against the tip the rig measures, per hold-out pose."""
         cap = self.writer.capture
-        obs = observations_from_capture(cap)
         errors = []
         rig = result.rig_pose
-        scale = result.speed_scale
-        for i, s in enumerate(cap.samples):
+        for s in cap.samples:
             if s.extra.get("purpose") != "holdout":
                 continue
-            tof = burst_median(s.tof_s) - result.receiver_latency_s
-            measured_rig = multilaterate((tof * obs.speed_nominal_mps[i] * scale)[None], cap.receivers_m)[0]
+            speed = float(cap.speed_of_sound.speed(s.temperature_degc, s.humidity_rh)) * result.speed_scale
+            measured_rig = tip_from_bursts(s.tof_s, speed, cap.receivers_m, result.receiver_latency_s)
             if not np.all(np.isfinite(measured_rig)):
                 continue
             flange = self.flange_of(s)
@@ -300,7 +298,7 @@ def _plan_context(s: _Session, q_start: np.ndarray, rig: Pose, emitter: np.ndarr
     axis = np.asarray(cfg.tool.beam_axis, float)
     samples = s.writer.capture.samples if s.writer is not None else []
     temp = samples[0].temperature_degc if samples else 20.0
-    speed = float(_sos(s.loaded).speed(temp))
+    speed = float(cfg.rig.speed_of_sound.law().speed(temp))
     return PlanContext(
         arm=s.arm, q_start=q_start, receivers_m=cfg.receivers_m, rig=rig, emitter_m=emitter,
         beam_axis=axis / np.linalg.norm(axis), beam_half_angle_rad=float(np.radians(cfg.rig.beam_half_angle_deg)),
@@ -312,8 +310,8 @@ def _plan_context(s: _Session, q_start: np.ndarray, rig: Pose, emitter: np.ndarr
 def _tip_in_rig(s: _Session, sample: Sample) -> np.ndarray:
     """The tip trilaterated in the rig frame from one sample (NaN where too few receivers heard it)."""
     cap = s.writer.capture
-    speed = cap.speed_of_sound.speed(sample.temperature_degc, sample.humidity_rh)
-    return multilaterate((burst_median(sample.tof_s) * speed)[None], cap.receivers_m)[0]
+    speed = float(cap.speed_of_sound.speed(sample.temperature_degc, sample.humidity_rh))
+    return tip_from_bursts(sample.tof_s, speed, cap.receivers_m)
 
 
 def _locate_capture(s: _Session, where: str) -> tuple[Sample, np.ndarray]:
@@ -396,7 +394,8 @@ def _execute(loaded: LoadedConfig, kind: str, write: bool, method: str,
         if kind == "verify":
             s.emitter_m = outcome.previous_tcp_m - s.offset_m
         s.writer = CaptureWriter(
-            Capture(loaded.config.receivers_m, [], _sos(loaded), loaded.config.robot.model, loaded.kinematics,
+            Capture(loaded.config.receivers_m, [], loaded.config.rig.speed_of_sound.law(), loaded.config.robot.model,
+                    loaded.kinematics,
                     extra={"tool": {"emitter_offset_mm": list(loaded.config.tool.emitter_offset_mm)},
                            "config_sha256": loaded.sha256}),
             s.capture_path,
@@ -448,15 +447,6 @@ def _shielded(fn) -> None:
         fn()
     finally:
         signal.signal(signal.SIGINT, old)
-
-
-def _sos(loaded: LoadedConfig):
-    from app.acoustics import SpeedOfSoundModel
-
-    sos = loaded.config.rig.speed_of_sound
-    if sos.model == "linear":
-        return SpeedOfSoundModel("linear", sos.c0_mps, sos.k_mps_per_degc)
-    return SpeedOfSoundModel("cramer", pressure_pa=sos.pressure_pa)
 
 
 def _run_poses(s: _Session, outcome: RunOutcome, method: str, verify_tolerance_mm: float | None = None) -> None:
@@ -631,9 +621,8 @@ def preview_plan(loaded: LoadedConfig) -> dict:
         s.connect()
         s.q_start = s.robot.read_joints().q_rad
         cap = s.rig.capture(s.cfg.rig.bursts)
-        speed = _sos(loaded).speed(cap.temperature_degc, cap.humidity_rh)
-        tof = burst_median(cap.tof_s)
-        tip = multilaterate((tof * speed)[None], s.cfg.receivers_m)[0]
+        speed = float(s.cfg.rig.speed_of_sound.law().speed(cap.temperature_degc, cap.humidity_rh))
+        tip = tip_from_bursts(cap.tof_s, speed, s.cfg.receivers_m)
         if not np.all(np.isfinite(tip)):
             raise DegenerateError("locate: the rig does not hear the tool at the start pose; put the tip above the "
                                   "plate, pointing at it")

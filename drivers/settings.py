@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from app.acoustics import SpeedOfSoundModel
 from drivers.base import AdapterSettings
 
 Vec3 = tuple[float, float, float]
@@ -67,6 +68,12 @@ class SpeedOfSoundSettings(_Section):
     c0_mps: float = Field(default=331.5, gt=200, lt=500)
     k_mps_per_degc: float = 0.607
     pressure_pa: float = Field(default=101_325.0, gt=50_000, lt=120_000)
+
+    def law(self) -> SpeedOfSoundModel:
+        """The law these settings name, as the capture file records it."""
+        if self.model == "linear":
+            return SpeedOfSoundModel("linear", self.c0_mps, self.k_mps_per_degc)
+        return SpeedOfSoundModel("cramer", pressure_pa=self.pressure_pa)
 
 
 class RigSettings(AdapterSettings):
