@@ -127,7 +127,9 @@ def test_crash_or_ctrl_c_leaves_a_valid_capture_that_solves(make_config, tmp_pat
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "calibrate", "--config", str(path)], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        capture = _wait_for_samples(lambda: sorted((tmp_path / "runs").glob("capture-*.json")), 11, proc)
+        # 4 locate samples and 8 fit samples are on disk when the run hangs on move 13, so the signal comes
+        # while it waits, not while it writes (a kill -9 mid-write must leave the old file, not half a new one)
+        capture = _wait_for_samples(lambda: sorted((tmp_path / "runs").glob("capture-*.json")), 12, proc)
         proc.send_signal(signal.SIGKILL if how == "kill" else signal.SIGINT)
         proc.wait(timeout=20)
     finally:
