@@ -390,48 +390,36 @@ def get_run(path: str | Path, run_id: int) -> RunRecord | None:
     return runs[0] if runs and runs[0].id == int(run_id) else None
 
 
-def last_written(path: str | Path, tool_name: str, controller: str | None = None) -> RunRecord | None:
-    """The last run that wrote a TCP for this tool (on this controller, when given)."""
+def _newest(path: str | Path, where: str, args: list) -> RunRecord | None:
+    """The newest run matching ``where`` (an SQL condition on the runs table), or None."""
     path = Path(path)
     if not path.exists():
         return None
-    sql = "SELECT * FROM runs WHERE written = 1 AND tool_name = ?"
-    args: list = [tool_name]
-    if controller is not None:
-        sql += " AND (controller = ? OR controller IS NULL)"
-        args.append(controller)
-    sql += " ORDER BY id DESC LIMIT 1"
 
     def query():
         with _open(path, create=False) as conn:
             conn.row_factory = sqlite3.Row
-            return conn.execute(sql, args).fetchone()
+            return conn.execute(f"SELECT * FROM runs WHERE {where} ORDER BY id DESC LIMIT 1", args).fetchone()
 
     row = _retry(query, path)
     return None if row is None else _record(row)
+
+
+def last_written(path: str | Path, tool_name: str, controller: str | None = None) -> RunRecord | None:
+    """The last run that wrote a TCP for this tool (on this controller, when given)."""
+    if controller is None:
+        return _newest(path, "written = 1 AND tool_name = ?", [tool_name])
+    return _newest(path, "written = 1 AND tool_name = ? AND (controller = ? OR controller IS NULL)",
+                   [tool_name, controller])
 
 
 def last_calibration(path: str | Path, controller: str | None) -> RunRecord | None:
     """The last sound calibration on this controller (runs store a plate pose only when their solve passed
     its quality checks): its plate pose spares the next runs locating the plate, and its speed of sound and
     latencies are a quick check's priors."""
-    path = Path(path)
-    if not path.exists():
-        return None
-    sql = "SELECT * FROM runs WHERE rig_pose_json IS NOT NULL"
-    args: list = []
-    if controller is not None:
-        sql += " AND controller = ?"
-        args.append(controller)
-    sql += " ORDER BY id DESC LIMIT 1"
-
-    def query():
-        with _open(path, create=False) as conn:
-            conn.row_factory = sqlite3.Row
-            return conn.execute(sql, args).fetchone()
-
-    row = _retry(query, path)
-    return None if row is None else _record(row)
+    if controller is None:
+        return _newest(path, "rig_pose_json IS NOT NULL", [])
+    return _newest(path, "rig_pose_json IS NOT NULL AND controller = ?", [controller])
 
 
 def _measured_axis(result: dict | None) -> np.ndarray | None:
