@@ -65,6 +65,20 @@ def make_config(tmp_path):
     return make
 
 
+@pytest.fixture
+def logged_cell(make_config, tmp_path):
+    """A maker of mock cells that log every command (``robot.event_log``): returns (loaded config, log path)."""
+    from app.config import load_config
+
+    def make(overrides: dict | None = None):
+        log = tmp_path / "robot.log"
+        overrides = dict(overrides or {})
+        overrides["robot"] = {"event_log": str(log), **overrides.get("robot", {})}
+        return load_config(make_config(overrides)), log
+
+    return make
+
+
 def run_cli(*args: str, timeout: float = 60, cwd: Path | None = None) -> subprocess.CompletedProcess:
     """Run ``tcpcal`` in a subprocess, as a user would."""
     env = {k: v for k, v in os.environ.items() if k != "TCPCAL_DEBUG"}
