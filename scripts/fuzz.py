@@ -59,7 +59,9 @@ def _capture_target(base: dict, workdir: Path, tally: collections.Counter, splic
     return target
 
 
-def _config_target(name: str, workdir: Path, tally: collections.Counter):
+def _mutated_config_target(name: str, workdir: Path, tally: collections.Counter, argv: list[str], judge):
+    """A hypothesis target: the named config mutated (its storage kept in ``workdir``), then ``tcpcal argv
+    --config <it>`` in-process; ``judge(outcome, path)`` asserts what a clean answer is."""
     base = fd.config_doc(name)
     storage = {"capture_dir": str(workdir / "runs"), "history_db": str(workdir / "history.sqlite")}
     path = workdir / "cell.yaml"
@@ -70,33 +72,29 @@ def _config_target(name: str, workdir: Path, tally: collections.Counter):
         if isinstance(doc, dict):
             doc = {**doc, "storage": storage}
         fd.write_yaml(path, doc)
-        outcome = fd.run_main(["history", "--config", str(path), "--json"])
+        outcome = fd.run_main([*argv, "--config", str(path)])
         tally[outcome.code] += 1
-        fd.check_outcome(outcome, str(path), exits={0, 2})
+        judge(outcome, str(path))
 
     return target
+
+
+def _config_target(name: str, workdir: Path, tally: collections.Counter):
+    """Mutated shipped configs read by ``tcpcal history``: they load, or one clean line and exit 2."""
+    return _mutated_config_target(name, workdir, tally, ["history", "--json"],
+                                  lambda outcome, path: fd.check_outcome(outcome, path, exits={0, 2}))
+
+
+def _judge_calibrate(outcome, path: str) -> None:
+    assert "Traceback" not in outcome.stderr and "internal error" not in outcome.stderr, outcome.stderr
+    assert outcome.code in {0, 2, 3, 4, 5}, (outcome.code, outcome.stderr)
+    if outcome.code == 2:
+        fd.check_outcome(outcome, path, exits={2})
 
 
 def _calibrate_target(workdir: Path, tally: collections.Counter):
     """Mutated mock-cell configs through a whole simulated run: configs that load must run or fail cleanly."""
-    base = fd.config_doc("mock.yaml")
-    storage = {"capture_dir": str(workdir / "runs"), "history_db": str(workdir / "history.sqlite")}
-    path = workdir / "cell.yaml"
-
-    @given(data=st.data())
-    def target(data) -> None:
-        doc = data.draw(fd.mutations(base, skip=("storage",))).apply(base)
-        if isinstance(doc, dict):
-            doc = {**doc, "storage": storage}
-        fd.write_yaml(path, doc)
-        outcome = fd.run_main(["calibrate", "--no-write", "--config", str(path)])
-        tally[outcome.code] += 1
-        assert "Traceback" not in outcome.stderr and "internal error" not in outcome.stderr, outcome.stderr
-        assert outcome.code in {0, 2, 3, 4, 5}, (outcome.code, outcome.stderr)
-        if outcome.code == 2:
-            fd.check_outcome(outcome, str(path), exits={2})
-
-    return target
+    return _mutated_config_target("mock.yaml", workdir, tally, ["calibrate", "--no-write"], _judge_calibrate)
 
 
 def _solver_target(tally: collections.Counter):
