@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import socket
+import threading
 import time
 
 import pytest
@@ -10,6 +13,7 @@ import pytest
 from app.cli import _read_token
 from app.config import load_config
 from app.errors import InputError
+from app.hmi import http
 from app.hmi.server import allowed_hosts, check_bind, create_app
 from app.hmi.service import CellService
 from tests.hmi_support import ThreadServer, request, try_state, until
@@ -129,6 +133,44 @@ def test_the_idle_socket_flood_does_not_starve_abort(server):
     finally:
         for s in flood:
             s.close()
+
+
+@pytest.mark.parametrize("outlives_close", [False, True])
+def test_a_request_in_flight_when_the_server_closes_ends_without_a_traceback(caplog, monkeypatch, outlives_close):
+    """A stop while a request is being served: close() lets it finish (up to CLOSE_WAIT_S); one that takes
+    longer finds the server gone and ends quietly, never with waitress's "Exception when servicing"."""
+    monkeypatch.setattr(http, "CLOSE_WAIT_S", 0.2)
+    entered, release = threading.Event(), threading.Event()
+
+    def app(environ, start_response):
+        entered.set()
+        release.wait(10)
+        start_response("200 OK", [("Content-Type", "text/plain")])
+        return [b"ok"]
+
+    server = http.make_server(app, "127.0.0.1", 0)
+    loop = threading.Thread(target=server.run, daemon=True)
+    loop.start()
+    client = socket.create_connection(("127.0.0.1", int(server.effective_port)), timeout=10)
+    client.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+    assert entered.wait(10)
+    server.stopping.set()
+    loop.join(5)
+    with caplog.at_level(logging.WARNING):
+        if outlives_close:
+            server.close()  # the request is still blocked in the application
+            release.set()
+        else:
+            closer = threading.Thread(target=server.close)
+            closer.start()
+            release.set()
+            closer.join(5)
+            assert not closer.is_alive()
+        until(lambda: not server.task_dispatcher.threads, "the request thread to end", timeout=10)
+    with contextlib.suppress(OSError):
+        client.close()
+    assert "Exception when servicing" not in caplog.text
+    assert "Bad file descriptor" not in caplog.text
 
 
 def test_a_trickling_client_is_cut_off(server):

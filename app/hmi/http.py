@@ -30,6 +30,7 @@ REQUEST_TIMEOUT_S = 10.0
 IDLE_TIMEOUT_S = 30  # a kept-alive connection with nothing to do (whole seconds: waitress's channel_timeout)
 THREADS = 8
 LOOP_S = 0.2
+CLOSE_WAIT_S = 2.0  # for requests in flight when the server closes
 
 log = logging.getLogger("tcpcal.hmi.http")
 
@@ -65,7 +66,23 @@ class GuardedServer(TcpWSGIServer):
         self.per_client_limit = per_client_limit
         self.evicted = 0  # connections closed to make room or for being too slow (for tests and logs)
         self.stopping = threading.Event()  # set (from a signal handler, too) to end run()
+        self.closed = False
         super().__init__(application, **kw)
+
+    def close(self):
+        """Stop the loop and the request threads before the sockets: a request still being served when the
+        server closes must not find its wake-up pipe gone (waitress would print a traceback for it)."""
+        self.stopping.set()
+        self.closed = True
+        self.task_dispatcher.shutdown(cancel_pending=True, timeout=CLOSE_WAIT_S)
+        super().close()
+
+    def pull_trigger(self):
+        try:
+            super().pull_trigger()
+        except OSError:
+            if not self.closed:
+                raise  # a request that outlived close() has nobody left to wake: nothing to report
 
     def run(self):
         """The event loop, until ``stopping`` is set: a stop is noticed within LOOP_S, and no exception from a
