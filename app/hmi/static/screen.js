@@ -614,7 +614,7 @@ function timeline(svg, pts, span, o) {
   }
   svg.appendChild(el("line", {class: "axis", x1: L, x2: W - R, y1: H - B, y2: H - B}));
   svg.appendChild(el("line", {class: "axis", x1: L, x2: L, y1: T, y2: H - B}));
-  const labels = new Set();
+  const labels = new Set(), placed = [], LABEL_GAP = 48;
   pts.forEach(({run: r, t, v}, i) => {
     const x = X(t), y = Y(v);
     const tip = `#${r.id} ${fmtTime(r.finished_utc || r.started_utc)} · ${r.kind} · ${endingWord[r.status] || r.status}`
@@ -629,8 +629,10 @@ function timeline(svg, pts, span, o) {
     mark.appendChild(el("title", {}, tip));
     svg.appendChild(mark);
     const label = fmtTime(r.finished_utc || r.started_utc);
-    if (!labels.has(label) && (i === 0 || i === pts.length - 1 || i % Math.ceil(pts.length / 4) === 0)) {
+    const wanted = i === 0 || i === pts.length - 1 || i % Math.ceil(pts.length / 4) === 0;
+    if (!labels.has(label) && wanted && placed.every((px) => Math.abs(px - x) >= LABEL_GAP)) {  // never two times on top of each other
       labels.add(label);
+      placed.push(x);
       svg.appendChild(el("text", {x, y: H - B + 16, "text-anchor": "middle"}, label));
     }
   });
