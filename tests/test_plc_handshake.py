@@ -129,6 +129,39 @@ def test_abort_is_an_edge_in_every_phase():
     assert hs.sample(False, True, 4) == (False, False)
 
 
+
+def test_start_found_low_after_a_lost_link_releases_what_it_held():
+    """Done was held while Start was high; the link went away and the PLC let go of Start meanwhile. The first
+    level after the reconnect is a baseline (no job from it), yet it ends the hold as a fall would: a PLC
+    must never find Done stuck on, and its next rising Start runs the next job."""
+    hs = Handshake(min_pulse_s=0.5)
+    hs.sample(False, False, 0)
+    hs.sample(True, False, 1)
+    hs.started(7)
+    hs.observe(ended(State.WITHIN_TOLERANCE), 2)
+    assert hs.outputs == Outputs(done=True, ok=True)
+    hs.rebase()
+    assert hs.sample(False, False, 9) == (False, False)
+    assert hs.outputs == Outputs() and hs.phase == Phase.IDLE
+    assert hs.sample(True, False, 10) == (True, False)
+    # the same while busy: a Start found low after a reconnect is a release, the job goes on
+    hs.started(8)
+    hs.rebase()
+    hs.sample(False, False, 11)
+    assert hs.outputs == Outputs(busy=True)
+    hs.observe(ended(State.DRIFTED, job=8, code=4), 12)
+    assert hs.outputs == Outputs(done=True, nok=True)
+    hs.sample(False, False, 12.5)
+    assert hs.outputs == Outputs()  # released: off after the minimum pulse, with no rising edge needed
+    # and a Start found high after a reconnect is neither a start nor a release
+    hs.sample(True, False, 13)
+    hs.started(9)
+    hs.observe(ended(State.WITHIN_TOLERANCE, job=9), 14)
+    hs.rebase()
+    assert hs.sample(True, False, 20) == (False, False)
+    assert hs.outputs == Outputs(done=True, ok=True)
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.tuples(st.booleans(), st.booleans(), st.sampled_from(list(State)), st.integers(0, 3)),
                 max_size=60))
@@ -162,13 +195,35 @@ def decode(msg: can.Message) -> dict:
 
 
 class Plc:
-    """The PLC's end of the bus: sends the command frame, records every status frame."""
+    """The PLC's end of the bus: sends the command frame on change and cyclically (as docs/plc.md asks of a
+    PLC), records every status frame; ``silent()`` stops its frames, as a PLC that died would, until the
+    next ``command()``."""
+
+    PERIOD_S = 0.05
 
     def __init__(self, channel: str):
         self.bus = can.Bus(interface="virtual", channel=channel)
         self.frames: list[dict] = []
         self._cond = threading.Condition()
+        self._send = threading.Lock()  # a change and the cyclic repeat never pass each other
+        self._bits: int | None = None  # None: nothing to repeat (not yet sent, or silent)
+        self._closed = threading.Event()
         self.notifier = can.Notifier(self.bus, [self._on])
+        self._cyclic = threading.Thread(target=self._repeat, daemon=True, name="test-plc-cyclic")
+        self._cyclic.start()
+
+    def _repeat(self) -> None:
+        while not self._closed.wait(self.PERIOD_S):
+            with self._send:
+                if self._bits is not None:
+                    self._frame(self._bits)
+
+    def _frame(self, bits: int) -> None:
+        self.bus.send(can.Message(arbitration_id=COMMAND, data=[bits], is_extended_id=False))
+
+    def silent(self) -> None:
+        with self._send:
+            self._bits = None
 
     def _on(self, msg: can.Message) -> None:
         if msg.arbitration_id == STATUS:
@@ -177,7 +232,9 @@ class Plc:
                 self._cond.notify_all()
 
     def command(self, start: bool = False, abort: bool = False) -> None:
-        self.bus.send(can.Message(arbitration_id=COMMAND, data=[start << START | abort << ABORT], is_extended_id=False))
+        with self._send:
+            self._bits = start << START | abort << ABORT
+            self._frame(self._bits)
 
     def until(self, predicate, what: str, timeout: float = 60.0) -> dict:
         with self._cond:
@@ -196,6 +253,8 @@ class Plc:
             return self.frames[n:]
 
     def close(self) -> None:
+        self._closed.set()
+        self._cyclic.join(5)
         self.notifier.stop()
         self.bus.shutdown()
 
@@ -258,6 +317,33 @@ def test_a_verify_on_can_runs_once_and_its_done_nok_holds_until_start_falls(make
         runner.close()
         service.shutdown()
     assert not runner.alive
+
+
+
+def test_a_plc_that_goes_silent_is_a_lost_link_and_done_never_sticks(make_config, channel, plc, tmp_path):
+    """The PLC's cyclic frames stop while Done is held (it died, or its cable came off) and it comes back with
+    Start low: the handshake names the silence, reopens, takes the first frame as a baseline, drops Done
+    without a job of its own, and the next rising Start runs the next job."""
+    service, runner = start_runner(handshake_config(make_config, channel, tmp_path, job="verify",
+                                                    command_timeout_s=0.3, retry_s=0.2))
+    try:
+        plc.baseline(runner)
+        plc.command(start=True)
+        first = plc.until(lambda f: f["busy"] and f["job"] > 0, "Busy with the job id")
+        plc.until(lambda f: not f["busy"], "the end of the job")
+        assert outputs(plc.frames[-1]) == ("done", "nok")
+        plc.silent()
+        until(lambda: runner.error and "no command frame from the PLC" in runner.error, "the silence to be named")
+        plc.command(start=False)  # back, having let go of Start meanwhile
+        plc.until(lambda f: outputs(f) == (), "Done to drop after the reconnect")
+        assert runner.starts == 1 and service.state()["run"] == 1  # the baseline started nothing
+        plc.command(start=True)
+        second = plc.until(lambda f: f["busy"] and f["job"] > first["job"], "the next job")
+        plc.until(lambda f: not f["busy"], "the end of the next job")
+        assert runner.starts == 2 and second["job"] == service.state()["run_id"]
+    finally:
+        runner.close()
+        service.shutdown()
 
 
 def test_a_calibrate_with_write_on_can_is_written_and_the_controller_keeps_it(make_config, channel, plc, tmp_path):

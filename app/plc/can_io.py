@@ -3,7 +3,9 @@
 Command frame (``command_id``, sent by the PLC on change and cyclically): its data bytes are the input
 bits, little-endian (byte 0 bit 0 is input 0). The first command frame after tcpcal started (or reopened
 the bus) is the baseline, never an edge, so a PLC that holds Start high across a restart of tcpcal does not
-start a job by it; after that the last frame's bits hold.
+start a job by it; after that the last frame's bits hold, until the frames stop for ``command_timeout_s``:
+then the PLC counts as gone (a lost link: the bus is reopened and the next frame is a baseline again), so a
+PLC that died with Start high is never read as holding it.
 
 Status frame (``status_id``, 8 bytes, sent by tcpcal at every change and every ``status_period_s`` by
 python-can's cyclic task, so a PLC notices a dead tcpcal by its silence):
@@ -23,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import struct
 import threading
+import time
 from collections import deque
 
 import can
@@ -49,6 +52,7 @@ class CanDigitalIO(DigitalIO):
         self._task = None
         self._bits = 0  # every output level last written
         self._inputs: int | None = None  # the last command frame's bits
+        self._last_at = 0.0  # when it came (time.monotonic)
         self._new: deque[int] = deque(maxlen=QUEUE)  # every command frame since the last read
         self._lock = threading.Lock()
         self.commands = 0  # command frames received
@@ -71,18 +75,24 @@ class CanDigitalIO(DigitalIO):
             return
         with self._lock:
             self._inputs = int.from_bytes(bytes(msg.data), "little")
+            self._last_at = time.monotonic()
             self._new.append(self._inputs)
             self.commands += 1
 
     def read(self) -> list[int]:
         if self._bus is None:
             raise DeviceFault(f"{self.name}: not open")
+        timeout = self.settings.command_timeout_s
         with self._lock:
             levels = list(self._new)
             self._new.clear()
-            if not levels and self._inputs is not None:
-                levels = [self._inputs]
-            return levels
+            if levels or self._inputs is None:
+                return levels
+            silent_s = time.monotonic() - self._last_at
+            if timeout is not None and silent_s > timeout:
+                raise DeviceFault(f"{self.name}: no command frame from the PLC for {silent_s:.1f} s "
+                                  f"(command_timeout_s {timeout:g}): its inputs are unknown until it sends again")
+            return [self._inputs]
 
     def write(self, levels: dict[int, bool], status: Status) -> None:
         """One status frame carries every output at once, so they change together (none is ever seen

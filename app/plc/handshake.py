@@ -2,7 +2,8 @@
 
 ``Handshake`` is the state machine alone (no I/O, time passed in), so its rules are tested without a bus:
 
-- the level of Start seen first (at start-up, after a reconnect) is the baseline, never a start;
+- the level of Start seen first (at start-up, after a reconnect) is the baseline, never a start; found low
+  after a reconnect, it ends what a held Start kept on (the PLC let go of it meanwhile);
 - a rising Start while idle runs the configured job: Busy at once; a start the cell refuses (another run
   holds it) is an Error at once;
 - Busy, Done and Error are mutually exclusive, and so are Ok and Nok, which come only with Done;
@@ -74,7 +75,9 @@ class Handshake:
     def sample(self, start: bool, abort: bool, now: float) -> tuple[bool, bool]:
         """Feed the input levels; returns (start the job, abort the run) for the edges that call for it."""
         rising = self._start is False and start
-        falling = self._start is True and not start
+        # a Start found low after a baseline-less gap (a lost link) releases as a fall would: whatever it held
+        # must not stay on; a Start found high is neither a start nor a release
+        falling = self._start is not False and not start
         abort_edge = self._abort is False and abort
         self._start, self._abort = start, abort
         ended = self.phase in (Phase.DONE, Phase.ERROR)

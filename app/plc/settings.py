@@ -113,6 +113,9 @@ class HandshakeSettings(_Section):
     command_id: int = Field(default=0x7E1, ge=0, le=0x1FFFFFFF)
     status_id: int = Field(default=0x7E2, ge=0, le=0x1FFFFFFF)
     status_period_s: float = Field(default=0.1, gt=0, le=10)
+    #: the PLC sends its command frame cyclically: silent this long (after a first frame), it counts as gone —
+    #: the link is reopened and the next frame is a baseline; null for a PLC that sends only on change
+    command_timeout_s: float | None = Field(default=1.0, gt=0, le=60)
 
     @model_validator(mode="after")
     def _consistent(self):
