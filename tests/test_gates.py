@@ -89,4 +89,36 @@ def test_limits_and_verdicts_cannot_be_changed_once_made():
 
 def test_the_gate_defaults_are_the_documented_ones():
     assert Gates() == Gates(max_sigma_mm=0.5, max_residual_rms_s=5e-6, max_rejected_fraction=0.25,
-                            max_holdout_error_mm=1.0)
+                            max_holdout_error_mm=1.0, max_axis_sigma_deg=0.5, max_roll_sigma_deg=1.0)
+    from app.config import GateSettings
+
+    assert GateSettings().max_axis_sigma_deg == 0.5 and GateSettings().max_roll_sigma_deg == 1.0
+
+
+def _frame_result(axis_deg: float | None, roll_deg: float | None) -> SolveResult:
+    r = _result()
+    r.axis_sigma_rad = None if axis_deg is None else np.radians(axis_deg)
+    r.roll_sigma_rad = None if roll_deg is None else np.radians(roll_deg)
+    return r
+
+
+@pytest.mark.parametrize(("axis_deg", "roll_deg", "axis_ok", "roll_ok"), [
+    (0.5, 1.0, True, True),  # at the limits: pass
+    (0.5001, 1.0, False, True),
+    (0.5, 1.0001, True, False),
+    (0.2, 0.3, True, True),
+])
+def test_a_tool_frames_axis_and_roll_sigma_are_gated_at_their_limits(axis_deg, roll_deg, axis_ok, roll_ok):
+    gates = Gates(max_axis_sigma_deg=0.5, max_roll_sigma_deg=1.0)
+    checks = _by_name(check_result(_frame_result(axis_deg, roll_deg), gates, 10))
+    axis, roll = checks["axis_sigma"], checks["roll_sigma"]
+    assert (axis.passed, roll.passed) == (axis_ok, roll_ok)
+    assert axis.value == pytest.approx(axis_deg) and axis.limit == 0.5 and axis.unit == "deg"
+    assert roll.value == pytest.approx(roll_deg) and roll.limit == 1.0 and roll.unit == "deg"
+    assert all_passed(list(checks.values())) == (axis_ok and roll_ok)
+
+
+def test_a_two_emitter_tool_has_an_axis_gate_and_no_roll_gate():
+    checks = check_result(_frame_result(0.7, None), Gates(), 10)
+    assert [c.name for c in checks] == ["sigma", "residual_rms", "axis_sigma", "rejected_fraction"]
+    assert not all_passed(checks) and failed_summary(checks) == "axis_sigma 0.7 > 0.5"
