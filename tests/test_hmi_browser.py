@@ -158,7 +158,8 @@ def test_a_button_run_seen_on_a_second_page_shows_no_stale_data(browser, make_co
 
     srv = _cell(make_config, tmp_path, "button")
     service = srv.service
-    slow = load_config(make_config({"robot": {"realtime_factor": 0.1}, "storage": {
+    # slow enough (about 10 s of wall time) that both pages are read while it still moves, on a loaded machine
+    slow = load_config(make_config({"robot": {"realtime_factor": 0.3}, "storage": {
         "capture_dir": str(tmp_path / "button" / "runs"), "history_db": str(tmp_path / "button" / "h.sqlite")}},
         name="button-slow.yaml"))
     bus = can.Bus(interface="virtual", channel=f"tcpcal-browser-{id(srv)}", receive_own_messages=False)
