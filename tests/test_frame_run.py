@@ -60,6 +60,7 @@ def test_the_torch_cell_is_calibrated_within_3_sigma_and_its_frame_written(torch
     assert np.degrees(np.linalg.norm(held["rotvec_rad"])) > 1.0  # the 1.5° bend made it into the controller
     capture = read_capture(doc["capture_file"])
     assert capture.tool is not None and capture.tool.names == ("tip", "rear")
+    assert capture.tool_extra == {"name": "torch"} and "tool" not in capture.extra  # version 2 carries the tool
     assert json.loads(Path(doc["capture_file"]).read_text())["format"] == "tcpcal-capture/2"
 
 

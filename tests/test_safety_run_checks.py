@@ -190,9 +190,27 @@ def test_verify_plans_about_the_controllers_tcp_not_the_nominal(logged_cell):
     out = verify(wrong)
     assert out.exit_code == 0 and out.message.startswith("verify: the TCP is within 0.5 mm"), out.message
     assert not out.written
-    fit = [s for s in read_capture(out.capture_file).samples if s.extra["purpose"] == "fit"]
+    capture = read_capture(out.capture_file)
+    fit = [s for s in capture.samples if s.extra["purpose"] == "fit"]
     assert len(fit) == wrong.config.verify.poses
     _assert_tips_where_planned(wrong, fit)
+    # the capture keeps the offset (an offline solve needs it) and the tool's name, as version 1 has them
+    assert capture.tool is None and capture.extra["tool"] == {"name": "tool", "emitter_offset_mm": [0.0, 0.0, 40.0]}
+    assert np.allclose(capture.emitter_offset_m, [0.0, 0.0, 0.04])
+
+
+def test_verify_aims_every_emitter_where_the_controllers_tcp_puts_it():
+    """The emitter lands at the controller's TCP minus the offset, and a tool frame's other emitters move with
+    it, keeping their shape."""
+    from app.run.execute import aimed_at
+
+    offset = np.array([0.0, 0.0, 0.04])
+    emitters = np.array([[0.001, 0.0, 0.2], [0.001, 0.0, 0.13]])  # the tip emitter first, the rear one 70 mm back
+    tcp = np.array([0.0015, -0.002, 0.187])  # what the controller holds
+    emitter, moved = aimed_at(tcp, offset, emitters[0], emitters)
+    assert np.allclose(emitter, tcp - offset, atol=1e-12)
+    assert np.allclose(moved[0], emitter, atol=1e-12)
+    assert np.allclose(moved - moved[0], emitters - emitters[0], atol=1e-12)  # the same shape, moved as one
 
 
 def test_calibrate_plans_about_the_nominal_tcp_not_the_controllers(logged_cell):

@@ -77,8 +77,7 @@ def _execute(loaded: LoadedConfig, kind: str, write: bool, method: str,
         outcome.controller_tcp = s.robot.read_tcp()
         outcome.previous_tcp_m = np.asarray(outcome.controller_tcp.translation_m, float)
         if kind == "verify":  # plan about what the controller holds: the tool as the cell uses it now
-            shift = outcome.previous_tcp_m - s.offset_m - s.emitter_m
-            s.emitter_m, s.emitters_m = s.emitter_m + shift, s.emitters_m + shift
+            s.emitter_m, s.emitters_m = aimed_at(outcome.previous_tcp_m, s.offset_m, s.emitter_m, s.emitters_m)
         tool_extra = {"name": cfg.tool.name}
         if not s.multi:
             tool_extra["emitter_offset_mm"] = list(cfg.tool.emitter_offset_mm)
@@ -123,6 +122,14 @@ def _execute(loaded: LoadedConfig, kind: str, write: bool, method: str,
     finally:
         shielded(lambda: _finish(s, outcome, record, cfg.storage.history_db))
     return outcome
+
+
+def aimed_at(tcp_m: np.ndarray, offset_m: np.ndarray, emitter_m: np.ndarray,
+             emitters_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The emitter (and every emitter of a tool frame, moved with it) where a TCP puts it: ``offset_m`` is the
+    TCP minus the emitter. verify plans with these, so a wrong nominal TCP in the config changes nothing."""
+    shift = np.asarray(tcp_m, float) - offset_m - emitter_m
+    return emitter_m + shift, emitters_m + shift
 
 
 def _references(s: Session, outcome: RunOutcome) -> None:
