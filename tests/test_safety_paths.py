@@ -341,3 +341,16 @@ def test_a_plate_pose_with_any_nan_is_refused(arm_and_limits, broken):
     rot, t = rig.rotation.copy(), rig.translation_m.copy()
     (rot if broken == "rotation" else t)[0] = np.nan
     assert pose_violation(arm, q0, limits, tool, Pose(rot, t)) == "the plate's pose is not a finite value"
+
+
+def test_every_emitter_of_a_tool_frame_and_its_tcp_are_checked_points():
+    """A torch with a third emitter 120 mm to the side: the points the path check keeps inside the bounds are
+    each emitter where it sits relative to emitter 0, and the TCP beyond emitter 0."""
+    from app.run.session import tool_points_m
+
+    emitters = np.array([[0.0, 0.0, 0.18], [0.0, 0.0, 0.11], [0.12, 0.0, 0.15]])
+    offset = np.array([0.0, 0.0, 0.015])
+    placed = np.array([0.002, -0.001, 0.183])  # emitter 0 as measured, 3 mm from its nominal place
+    points = tool_points_m(emitters, offset, placed)
+    expected = np.vstack([emitters + (placed - emitters[0]), placed + offset])
+    assert points.shape == (4, 3) and np.allclose(points, expected, atol=1e-12)

@@ -33,6 +33,13 @@ SETTLE_POLL_S = 0.02
 ALREADY_THERE_RAD = 1e-7  # a move this small is not commanded at all
 
 
+def tool_points_m(emitters_m: np.ndarray, offset_m: np.ndarray, emitter_m: np.ndarray) -> np.ndarray:
+    """Every emitter of the tool, placed so that emitter 0 is at ``emitter_m`` (the others keep their places
+    relative to it), then the TCP (``offset_m`` beyond emitter 0), in flange axes."""
+    emitters = np.asarray(emitters_m, float)
+    return np.vstack([emitters - emitters[0] + emitter_m, emitter_m + offset_m])
+
+
 class Session:
     """One run's devices, capture file and bookkeeping."""
 
@@ -102,8 +109,7 @@ class Session:
     def tool_points(self, emitter_m: np.ndarray) -> np.ndarray:
         """Every emitter and the TCP in flange axes (``emitter_m`` placing emitter 0): all must stay inside
         the bounds."""
-        emitters = self.emitters_m - self.emitters_m[0] + emitter_m
-        return np.vstack([emitters, emitter_m + self.offset_m])
+        return tool_points_m(self.emitters_m, self.offset_m, emitter_m)
 
     def move(self, q: np.ndarray, emitter_m: np.ndarray, rig: Pose | None, what: str) -> str | None:
         """Safety-checked joint move; the reason (and no motion) if the path leaves the bounds."""
