@@ -77,7 +77,6 @@ class MockRobot(RobotAdapter):
         self._state = self._load_state()
         self._tcp = self._state_pose(self._state.get("active_tcp"))
         self._moves = 0
-        self._stopped = False
         self._connected = False
 
     @property
@@ -120,7 +119,6 @@ class MockRobot(RobotAdapter):
         q = np.asarray(q_rad, float)
         if np.any(q < self.arm.lower_limits_rad) or np.any(q > self.arm.upper_limits_rad):
             raise DeviceFault("mock robot: target outside joint limits")
-        self._stopped = False
         duration = trapezoid_duration(float(np.max(np.abs(q - self._q))), speed_rad_s, accel_rad_s2)
         self._clock.sleep(duration)
         self._q = q
@@ -135,7 +133,6 @@ class MockRobot(RobotAdapter):
         return bool(np.max(np.abs(self._ring(self._clock.now()))) < np.radians(1e-4))
 
     def stop(self) -> None:
-        self._stopped = True
         self._log("stop")
 
     # ------------------------------------------------------------------------- the controller's memory

@@ -47,6 +47,16 @@ def test_a_target_beyond_the_joint_limits_is_a_fault_and_the_arm_stays(controlle
     np.testing.assert_allclose(robot.read_joints().q_rad, q0, atol=1e-9)
 
 
+@pytest.mark.parametrize("elbow_deg", [180.0, -180.0])
+def test_a_target_exactly_at_a_joint_limit_is_reached(controller, elbow_deg):
+    robot = controller()
+    robot.connect()
+    at = robot.read_joints().q_rad.copy()
+    at[2] = np.radians(elbow_deg)
+    robot.move_joints(at, 1.0, 1.0)
+    assert robot.read_joints().q_rad[2] == pytest.approx(at[2], abs=1e-3)  # there, still ringing a little
+
+
 def test_nothing_is_accepted_before_connect_or_after_close(controller):
     robot = controller()
     with pytest.raises(DeviceFault, match="not connected"):
@@ -98,6 +108,7 @@ def test_a_state_file_that_cannot_be_written_is_a_fault_not_a_silent_loss(make_c
     loaded = load_config(make_config({"robot": {"state_file": str(blocker / "mock-controller.json")}}))
     robot = loaded.robot_class(loaded.config.robot, AdapterContext(WallClock(), extras={"config": loaded.config}))
     robot.connect()
-    with pytest.raises(DeviceFault, match="cannot keep the TCP"):
+    with pytest.raises(DeviceFault, match="cannot keep the TCP") as info:
         robot.write_tcp(Pose(np.eye(3), np.array([0.0, 0.0, 0.2])))
+    assert "[Errno" not in str(info.value) and str(info.value).count(str(blocker)) == 1  # the OS's reason, once
     assert np.allclose(robot.read_tcp().translation_m / MM, [0, 0, 180])  # it kept nothing it could not store
