@@ -143,6 +143,46 @@ def pose_difference(a: Pose, b: Pose) -> tuple[float, float]:
     return float(np.linalg.norm(a.translation_m - b.translation_m)), angle
 
 
+def status_fault(connected: bool, bits: int, safety: int, runtime: int) -> str | None:
+    """Why the controller's RTDE state rules out going on (``safety_status_bits``: any one stop bit is enough),
+    or None."""
+    if not connected:
+        return "lost the RTDE connection to the controller"
+    if bits & ((1 << BIT_ESTOP) | (1 << BIT_SYS_ESTOP) | (1 << BIT_ROBOT_ESTOP)):
+        return f"emergency stop (safety mode {SAFETY_NAMES.get(safety, safety)})"
+    if bits & (1 << BIT_PROTECTIVE):
+        return "protective stop: clear it on the pendant before a new run"
+    if bits & ((1 << BIT_SAFEGUARD) | (1 << BIT_VIOLATION) | (1 << BIT_FAULT)):
+        return f"safety stop (safety mode {SAFETY_NAMES.get(safety, safety)})"
+    if runtime != RUNTIME_PLAYING:
+        return (f"the control script stopped (program state {RUNTIME_NAMES.get(runtime, runtime)}): was the "
+                f"program stopped on the pendant or by another client?")
+    return None
+
+
+class FreshWatch:
+    """The controller's clock must move: the same RTDE timestamp for longer than ``timeout_s`` is a stall
+    (joints that do not change because nothing arrives must never pass for an arm at rest)."""
+
+    def __init__(self, timeout_s: float):
+        self.timeout_s = timeout_s
+        self._last: tuple[float, float] | None = None  # (RTDE timestamp, when it last changed)
+
+    def update(self, timestamp: float, now: float) -> float | None:
+        """Seconds without a new state, when that is beyond the timeout; else None."""
+        if self._last is None or timestamp != self._last[0]:
+            self._last = (timestamp, now)
+            return None
+        silent = now - self._last[1]
+        return silent if silent > self.timeout_s else None
+
+
+def readback_differs(want: Pose, back: Pose) -> bool:
+    """A read-back TCP that is not the one written: beyond ``READBACK_TOLERANCE`` in position (m) or angle (rad)."""
+    dt, dr = pose_difference(want, back)
+    return dt > READBACK_TOLERANCE or dr > READBACK_TOLERANCE
+
+
 def describe_tcp(pose: Pose) -> str:
     """mm and the rotation vector in degrees, for messages."""
     v = tcp_vector(pose)
@@ -165,7 +205,7 @@ class URRobot(RobotAdapter):
         self._host: ClientHost | None = None
         self._fault: str | None = None
         self._took_control = False  # our control script was started: if the link is lost, stop what runs
-        self._fresh_ts: tuple[float, float] | None = None  # (RTDE timestamp, when it last changed)
+        self._fresh = FreshWatch(settings.stall_timeout_s)
 
     @property
     def clock(self) -> Clock:
@@ -190,7 +230,8 @@ class URRobot(RobotAdapter):
     # ------------------------------------------------------------------------------ connect
     def connect(self) -> None:
         s = self.settings
-        self._fault, self._fresh_ts, self._took_control = None, None, False  # a new connection: nothing latched
+        self._fault, self._took_control = None, False  # a new connection: nothing latched
+        self._fresh = FreshWatch(self.settings.stall_timeout_s)
         if s.control == "external_control":
             if self._handover is None:
                 raise InputError("robot.control: external_control: a robot program hands control over at its "
@@ -262,31 +303,17 @@ class URRobot(RobotAdapter):
         connected, ts, bits, safety, runtime = self._batch("status", [
             ("receive", "isConnected", []), ("receive", "getTimestamp", []), ("receive", "getSafetyStatusBits", []),
             ("receive", "getSafetyMode", []), ("receive", "getRuntimeState", [])])
-        why = None
-        if not connected:
-            why = "lost the RTDE connection to the controller"
-        elif bits & ((1 << BIT_ESTOP) | (1 << BIT_SYS_ESTOP) | (1 << BIT_ROBOT_ESTOP)):
-            why = f"emergency stop (safety mode {SAFETY_NAMES.get(safety, safety)})"
-        elif bits & (1 << BIT_PROTECTIVE):
-            why = "protective stop: clear it on the pendant before a new run"
-        elif bits & ((1 << BIT_SAFEGUARD) | (1 << BIT_VIOLATION) | (1 << BIT_FAULT)):
-            why = f"safety stop (safety mode {SAFETY_NAMES.get(safety, safety)})"
-        elif runtime != RUNTIME_PLAYING:
-            why = (f"the control script stopped (program state {RUNTIME_NAMES.get(runtime, runtime)}): was the "
-                   f"program stopped on the pendant or by another client?")
+        why = status_fault(connected, bits, safety, runtime)
         if why:
             self._fault = f"{self.name}: {why}"
             raise DeviceFault(self._fault)
         self._check_fresh(ts)
 
     def _check_fresh(self, timestamp: float) -> None:
-        """The controller's clock must move: the same RTDE timestamp for ``stall_timeout_s`` is a stall."""
-        now = time.monotonic()
-        if self._fresh_ts is None or timestamp != self._fresh_ts[0]:
-            self._fresh_ts = (timestamp, now)
-        elif now - self._fresh_ts[1] > self.settings.stall_timeout_s:
+        silent = self._fresh.update(timestamp, time.monotonic())
+        if silent is not None:
             self._fault = (f"{self.name}: the controller stopped sending its state (no RTDE update for "
-                           f"{now - self._fresh_ts[1]:.1f} s): it has stalled, or the network is down")
+                           f"{silent:.1f} s): it has stalled, or the network is down")
             raise DeviceFault(self._fault)
 
     # ----------------------------------------------------------------------------- joints
@@ -394,8 +421,7 @@ class URRobot(RobotAdapter):
         return back
 
     def _compare(self, want: Pose, back: Pose, how: str) -> None:
-        dt, dr = pose_difference(want, back)
-        if dt > READBACK_TOLERANCE or dr > READBACK_TOLERANCE:
+        if readback_differs(want, back):
             raise DeviceFault(f"{self.name}: after {how} the controller reads back TCP {describe_tcp(back)}, not "
                               f"the {describe_tcp(want)} written (it may hold either)")
 

@@ -293,8 +293,10 @@ def test_a_receive_link_that_drops_is_a_lost_connection(cell):
 
 
 def test_write_tcp_reads_back_the_whole_tool_frame(cell):
-    fake, robot, _, _, _ = cell
+    fake, robot, _, tmp, _ = cell
+    before = _script(tmp).read_text() if _script(tmp).exists() else None
     back = robot.write_tcp(ROTATED_TCP)
+    assert (_script(tmp).read_text() if _script(tmp).exists() else None) == before  # active: no file is written
     dt, dr = pose_difference(back, ROTATED_TCP)
     assert dt < 1e-9 and dr < 1e-9
     dt, dr = pose_difference(robot.read_tcp(), ROTATED_TCP)
@@ -336,6 +338,7 @@ def test_installation_write_is_read_back_from_the_reloaded_installation(cell):
         np.testing.assert_allclose(state["installation_tcp"], [*ROTATED_TCP.translation_m, 0.0, 0.2, 0.6], atol=1e-11)
         written = parse_tcp_script(_script(tmp).read_text())
         np.testing.assert_allclose(written, [*ROTATED_TCP.translation_m, 0.0, 0.2, 0.6], atol=1e-11)
+        assert _script(tmp).read_text().splitlines()[0].endswith(" — installation tcpcal.installation")
         assert state["counts"]["set_tcp"] == set_before  # the reloaded installation alone made it active
         assert "installation tcpcal.installation reloaded" in inst.describe_write()
         inst.read_joints()  # the new control script answers
@@ -460,7 +463,7 @@ def test_connect_refuses_a_controller_it_cannot_drive(cell, fault, message):
 
 
 def test_a_snippet_write_reaches_the_programs_that_include_it(cell):
-    fake, robot, config, _, _ = cell
+    fake, robot, config, tmp, _ = cell
     robot.close()
     snippet = URRobot(_settings(config, tcp_write="installation"), AdapterContext(WallClock()))  # no installation
     snippet.connect()
@@ -468,6 +471,7 @@ def test_a_snippet_write_reaches_the_programs_that_include_it(cell):
         snippet.write_tcp(ROTATED_TCP)
     finally:
         snippet.close()
+    assert " — " not in _script(tmp).read_text().splitlines()[0]  # no installation to name
     want = [*ROTATED_TCP.translation_m, 0.0, 0.2, 0.6]
     np.testing.assert_allclose(fake.state()["active_tcp"], want, atol=1e-9)  # set for now, and it stays
     try:
