@@ -168,3 +168,26 @@ def test_stop_with_nothing_connected_does_nothing_and_never_raises():
     robot._host.alive = False
     robot.stop()
     assert robot._host.requests == []
+
+
+def test_the_snippet_is_written_whole_into_folders_that_do_not_exist_yet(tmp_path):
+    from drivers.ur_fake.controller import parse_tcp_script
+
+    path = tmp_path / "cell" / "programs" / "tcpcal_tcp.script"
+    robot = URRobot(URRobotSettings(tcp_write="installation", tcp_script_path=str(path)), AdapterContext(WallClock()))
+    tcp = Pose(rotvec_to_matrix([0.0, 0.2, 0.6]), np.array([0.0015, -0.002, 0.182]))
+    robot._write_snippet(tcp)
+    np.testing.assert_allclose(parse_tcp_script(path.read_text()), tcp_vector(tcp), atol=1e-12)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["tcpcal_tcp.script"]  # no temporary file left
+
+
+def test_a_snippet_that_cannot_be_written_is_a_fault_with_the_systems_reason(tmp_path):
+    from app.errors import DeviceFault
+
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    robot = URRobot(URRobotSettings(tcp_write="installation", tcp_script_path=str(blocker / "tcpcal_tcp.script")),
+                    AdapterContext(WallClock()))
+    with pytest.raises(DeviceFault, match="cannot write") as info:
+        robot._write_snippet(Pose(np.eye(3), np.zeros(3)))
+    assert "[Errno" not in str(info.value) and str(info.value).count(str(blocker)) == 1
