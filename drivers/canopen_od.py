@@ -154,6 +154,7 @@ def cia402_od(node_id: int = 1) -> od.ObjectDictionary:
         ("Position actual value", 0x6064, 0, dt.INTEGER32, "ro", 0, True),
         ("Velocity actual value", 0x606C, 0, dt.INTEGER32, "ro", 0, True),
         ("Target position", 0x607A, 0, dt.INTEGER32, "rww", 0, True),
+        ("Max profile velocity", 0x607F, 0, dt.UNSIGNED32, "rw", 0xFFFFFFFF, True),
         ("Profile velocity", 0x6081, 0, dt.UNSIGNED32, "rw", 0, True),
         ("Profile acceleration", 0x6083, 0, dt.UNSIGNED32, "rw", 0, True),
         ("Profile deceleration", 0x6084, 0, dt.UNSIGNED32, "rw", 0, True),

@@ -50,10 +50,14 @@ def test_pp_move_starts_together_and_arrives_together(cell):
     assert moves[0].sync is not None and {m.sync for m in moves} == {moves[0].sync}  # one SYNC started all
     # the profiles the host wrote over SDO plan one duration for every joint...
     planned = []
+    dmax = float(np.max(np.abs(target - q0)))
     for n, dq in zip(NODES, np.abs(target - q0), strict=True):
         drive = sim.nodes[n]
         v, a, d = (drive.value(i) for i in (0x6081, 0x6083, 0x6084))
         assert a == d
+        # the configured speed and acceleration, shared out by distance, in the drive's own counts
+        assert v == pytest.approx(SPEED * dq / dmax * drive.counts_per_rad(), abs=1.0)
+        assert a == pytest.approx(ACCEL * dq / dmax * drive.counts_per_rad(), abs=1.0)
         planned.append(trapezoid_duration(dq * drive.counts_per_rad(), v, a))  # the drive's own scale
     assert max(planned) - min(planned) < 1e-3 * max(planned)
     # ...and the simulated drives ran them so: the profiles' own durations, in simulated time
@@ -61,6 +65,29 @@ def test_pp_move_starts_together_and_arrives_together(cell):
     assert max(ran) - min(ran) < 1e-3 * max(ran)
     assert ran[0] == pytest.approx(max(planned), rel=1e-3)
     assert all(sim.nodes[n].state == OPERATION_ENABLED for n in NODES)
+
+
+
+def test_a_drive_slower_than_its_profile_is_a_fault_at_the_moves_time_limit_naming_it(tmp_path):
+    """Drives 3 and 5 limited by their own 0x607F (max profile velocity) to a crawl: the move is given its
+    profile's duration × 1.5 plus the margin, then ends as a fault that names the first drive still short of
+    its target, and the arm is stopped."""
+    margin = 0.3
+    slow = {"max_profile_velocity": 100}  # counts/s: about 0.6 °/min at the joint
+    c = Cell(write_config(tmp_path, at_nodes(list(NODES), per_drive={2: slow, 4: slow},
+                                             move_timeout_margin_s=margin)), rig=False)
+    try:
+        q0 = c.robot.read_joints().q_rad
+        target = q0 + np.radians([20, -10, 15, 5, -30, 40])
+        limit = trapezoid_duration(math.radians(40), SPEED, ACCEL) * 1.5 + margin
+        t0 = time.monotonic()
+        with pytest.raises(DeviceFault, match=rf"node 3 \(joint 3\)\S*: target not reached within {limit:.1f} s"):
+            c.robot.move_joints(target, SPEED, ACCEL)
+        took = time.monotonic() - t0
+        assert limit <= took < limit + 1.0, (took, limit)
+        assert np.all(np.abs(c.sim.true_q()[[2, 4]] - target[[2, 4]]) > math.radians(5))  # they really lag
+    finally:
+        c.close()
 
 
 def test_a_count_scale_twice_the_drives_gives_joints_off_by_exactly_that(tmp_path):

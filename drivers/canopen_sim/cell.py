@@ -38,6 +38,8 @@ def drive_dictionary(spec: SimDriveSettings, quick_stop_option: int) -> od.Objec
         d[0x608F][1].default, d[0x608F][2].default = spec.encoder_increments, 1
         d[0x6091][1].default, d[0x6091][2].default = spec.gear
         d[0x605A].default = quick_stop_option  # the drive's own setting; the host never writes it
+        if spec.max_profile_velocity is not None:
+            d[0x607F].default = spec.max_profile_velocity
     else:
         d[0x6001].default = spec.encoder_increments
     d[0x1006].default = spec.cycle_period_us

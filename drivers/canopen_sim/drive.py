@@ -216,6 +216,7 @@ class SimDrive(SimAxis):
             sdo = self.local.sdo
             target = float(sdo[0x607A].raw)
             v, a, d = (float(sdo[i].raw) for i in (0x6081, 0x6083, 0x6084))
+            v = min(v, float(sdo[0x607F].raw))  # CiA 402: the profile velocity is limited to the max profile velocity
             if cw & 0x40:  # relative
                 target += self.position()[0]
             with self.lock:

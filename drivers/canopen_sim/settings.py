@@ -37,6 +37,9 @@ class SimDrive(_Section):
     #: 0x1019 as this drive implements it: rw, ro (a write is refused) or absent (no counter check)
     sync_counter_object: Literal["rw", "ro", "absent"] = "rw"
     cycle_period_us: int = Field(default=0, ge=0)  # 0x1006 at power-on; CiA 301 refuses 0x1019 writes while ≠ 0
+    #: 0x607F max profile velocity (counts/s; the generic dictionary's 0xFFFFFFFF when omitted): the drive runs
+    #: a set-point no faster than this, whatever 0x6081 asks (a drive limited for commissioning)
+    max_profile_velocity: int | None = Field(default=None, ge=1, le=0xFFFFFFFF)
 
     @field_validator("sync_counter_overflow")
     @classmethod
