@@ -68,6 +68,14 @@ def test_pp_move_starts_together_and_arrives_together(cell):
 
 
 
+
+def test_a_move_to_where_the_arm_is_commands_nothing(cell):
+    robot, sim = cell.robot, cell.sim
+    before = {n: len(sim.nodes[n].moves) for n in NODES}
+    robot.move_joints(robot.read_joints().q_rad, SPEED, ACCEL)
+    assert {n: len(sim.nodes[n].moves) for n in NODES} == before  # no set-point reached any drive
+
+
 def test_a_drive_slower_than_its_profile_is_a_fault_at_the_moves_time_limit_naming_it(tmp_path):
     """Drives 3 and 5 limited by their own 0x607F (max profile velocity) to a crawl: the move is given its
     profile's duration × 1.5 plus the margin, then ends as a fault that names the first drive still short of
