@@ -353,3 +353,53 @@ def test_the_run_accepts_what_the_controller_verified_and_stored_at_its_resoluti
         assert [ctl.read(0x2250, s) for s in (1, 2, 3)] == [1935, 330, 12500]
     finally:
         ctl.close()
+
+
+# ------------------------------------------------------------------ the write-back's own checks, no bus needed
+def _writeback(**settings):
+    from drivers.canopen_robot.settings import WriteBackSettings
+    from drivers.canopen_robot.tcp import TcpWriteBack
+
+    base = {"mode": "sdo", "node": 20, "rotation": "rpy_xyz_deg", "store_subindex": None,
+            "objects": [{"axis": a, "index": 0x2200, "subindex": k + 1} for k, a in enumerate(
+                ("x_mm", "y_mm", "z_mm", "rx_deg", "ry_deg", "rz_deg"))]}
+    return TcpWriteBack(WriteBackSettings.model_validate({**base, **settings}))
+
+
+@pytest.mark.parametrize(("value", "fits"), [(327.67, True), (-327.68, True), (327.68, False), (-327.69, False)])
+def test_an_int16_object_takes_exactly_its_range(value, fits):
+    from drivers.canopen_robot.settings import WriteObject
+
+    wb = _writeback()
+    obj = WriteObject(axis="x_mm", index=0x2200, subindex=1, type="int16", scale=0.01)
+    if fits:
+        assert wb._raw(obj, value) == round(value / 0.01)
+    else:
+        with pytest.raises(DeviceFault, match="does not fit int16"):
+            wb._raw(obj, value)
+
+
+def test_a_read_back_is_judged_per_axis_in_its_own_unit():
+    """mm against tolerance_mm, degrees against tolerance_deg (here 100× apart); an axis the controller has
+    no object for is skipped, the ones after it still judged."""
+    from app.geometry import Pose
+
+    wb = _writeback(tolerance_mm=0.001, tolerance_deg=0.1)
+    values = {"x_mm": 1.5, "y_mm": -2.0, "z_mm": 182.0, "rx_deg": 0.0, "ry_deg": 0.0, "rz_deg": 0.0}
+    same = Pose.identity()
+    wb._compare(values, {**values, "rx_deg": 0.05}, same, same, "node 20")  # 0.05° is within 0.1°
+    with pytest.raises(DeviceFault, match="x_mm read back"):
+        wb._compare(values, {**values, "x_mm": 1.505}, same, same, "node 20")  # 5 µm is not within 1 µm
+    no_x = {k: v for k, v in values.items() if k != "x_mm"}
+    with pytest.raises(DeviceFault, match="z_mm read back"):
+        wb._compare(values, {**no_x, "z_mm": 182.01}, same, same, "node 20")
+
+
+def test_a_controller_without_rotation_objects_takes_a_tcp_within_the_degree_tolerance():
+    wb = _writeback(tolerance_mm=0.001, tolerance_deg=0.1,
+                    objects=[{"axis": a, "index": 0x2200, "subindex": k + 1} for k, a in enumerate(
+                        ("x_mm", "y_mm", "z_mm"))])
+    values = {"x_mm": 1.5, "y_mm": -2.0, "z_mm": 182.0, "rx_deg": 0.05, "ry_deg": 0.0, "rz_deg": 0.0}
+    wb._check_holdable(values, "node 20")  # a 0.05° turn it cannot hold is within 0.1°
+    with pytest.raises(DeviceFault, match="no object for rx_deg"):
+        wb._check_holdable({**values, "rx_deg": 0.2}, "node 20")
