@@ -403,3 +403,43 @@ def test_a_controller_without_rotation_objects_takes_a_tcp_within_the_degree_tol
     wb._check_holdable(values, "node 20")  # a 0.05° turn it cannot hold is within 0.1°
     with pytest.raises(DeviceFault, match="no object for rx_deg"):
         wb._check_holdable({**values, "rx_deg": 0.2}, "node 20")
+
+
+@pytest.mark.parametrize(("doc", "says"), [
+    ({"format": "tcpcal-tcp/2", "tcp": {"xyz_mm": [1, 2, 3], "rpy_deg": [0, 0, 0]}}, "format is 'tcpcal-tcp/2'"),
+    ({"format": "tcpcal-tcp/1", "tcp": {"xyz_mm": [1, 2, 3]}}, "tcp needs exactly one of"),
+    ({"format": "tcpcal-tcp/1", "tcp": {"xyz_mm": [1, 2, 3], "rpy_deg": [0, 0, 0], "rotvec_deg": [0, 0, 0]}},
+     "tcp needs exactly one of"),
+])
+def test_a_tcp_file_of_a_newer_format_or_without_one_rotation_is_refused(tmp_path, doc, says):
+    from drivers.canopen_robot.tcp import read_tcp_file
+
+    path = tmp_path / "tcp.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(DeviceFault, match=f"unreadable: {says}"):
+        read_tcp_file(path)
+
+
+def test_a_tcp_file_is_written_into_folders_that_do_not_exist_yet_and_read_back(tmp_path):
+    from drivers.canopen_robot.tcp import read_tcp_file, write_tcp_file
+
+    path = tmp_path / "controller" / "share" / "tcp.json"
+    values = {"x_mm": 1.5, "y_mm": -2.0, "z_mm": 182.0, "rx_deg": 1.0, "ry_deg": -2.0, "rz_deg": 30.0}
+    write_tcp_file(path, values, "rotvec_deg")
+    assert read_tcp_file(path) == (values, "rotvec_deg")
+
+
+def test_axes_a_controller_does_not_hold_read_as_zero():
+    from drivers.canopen_robot.tcp import tcp_pose
+
+    pose = tcp_pose({"z_mm": 182.0})
+    assert np.allclose(pose.translation_m, [0.0, 0.0, 0.182]) and np.allclose(pose.rotation, np.eye(3))
+
+
+def test_without_a_file_or_objects_the_tcp_reads_as_the_flange_and_the_file_mode_says_where(tmp_path):
+    none = _writeback(mode="none", node=None, objects=[])
+    assert np.allclose(none.read().translation_m, 0.0) and "writes nothing" in none.describe()
+    path = tmp_path / "tcp.json"
+    file = _writeback(mode="file", path=str(path), node=None, objects=[])
+    assert np.allclose(file.read().translation_m, 0.0)  # nothing written yet
+    assert file.describe() == f"written to {path} for the controller to load"
