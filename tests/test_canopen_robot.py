@@ -322,6 +322,7 @@ def test_stop_never_raises_when_the_bus_is_gone(cell):
     ("heartbeat_stop", 3, r"node 3 \(joint 3\): heartbeat lost"),
     ("tpdo_missing", 4, r"node 4 \(joint 4\): no TPDO1 .* of SYNC"),
     ("emcy", 2, r"node 2 \(joint 2\): EMCY 0x8611"),
+    ("drive_fault_quiet", 5, r"node 5 \(joint 5\)\S*: drive fault during motion \(statusword 0x\w{4}\)"),
     ("bus_error", None, r"bus virtual:tcpcal-sim: 10 error frames|bus virtual:tcpcal-sim: 5 error frames"),
 ])
 def test_fault_during_motion_stops_every_drive_and_names_the_node(tmp_path, fault, node, pattern):

@@ -110,7 +110,7 @@ class SimCell:
 
     # --- faults ------------------------------------------------------------------------------------
     def inject(self, fault: str, node: int | None = None, code: int = 0x8611, count: int = 10) -> None:
-        """Inject a named fault now: heartbeat_stop, tpdo_missing, sdo_mute, emcy, bus_error."""
+        """Inject a named fault now: heartbeat_stop, tpdo_missing, sdo_mute, emcy, drive_fault_quiet, bus_error."""
         if self._closed:
             return
         if fault == "bus_error":
@@ -129,6 +129,8 @@ class SimCell:
             target.mute_sdo()
         elif fault == "emcy":
             target.inject_fault(code)
+        elif fault == "drive_fault_quiet":
+            target.inject_fault(code, emcy=False)
         else:
             raise ValueError(f"unknown fault {fault!r}")
 

@@ -248,11 +248,13 @@ class SimDrive(SimAxis):
         elif option == 3:
             self._quick_stop()
 
-    def inject_fault(self, code: int) -> None:
-        """A drive fault: brake, enter FAULT and send the EMCY (as a following error would)."""
+    def inject_fault(self, code: int, emcy: bool = True) -> None:
+        """A drive fault: brake, enter FAULT and send the EMCY (as a following error would); without ``emcy``
+        only the statusword says so."""
         self._leave_enabled()
         self.state, self.error_code = FAULT, code
-        self.send_emcy(code, 0x01)
+        if emcy:
+            self.send_emcy(code, 0x01)
         self.send_event_tpdos()
 
 

@@ -349,9 +349,10 @@ class SimNode:
                 self.network.send_message(cfg[0], payload)
 
     # --- emergencies ------------------------------------------------------------------------------------
-    def inject_fault(self, code: int) -> None:
+    def inject_fault(self, code: int, emcy: bool = True) -> None:
         """Fault injection: the device reports an error (an EMCY with ``code``)."""
-        self.send_emcy(code, ERR_REG_GENERIC)
+        if emcy:
+            self.send_emcy(code, ERR_REG_GENERIC)
 
     def signal(self, code: int, register: int, data: bytes = b"") -> None:
         """Enter an error state: one EMCY on entering it, none while it lasts."""

@@ -82,7 +82,9 @@ class SimController(_Section):
 class SimFault(_Section):
     """A fault the simulator injects (tests and demos of the fault paths)."""
 
-    fault: Literal["heartbeat_stop", "tpdo_missing", "sdo_mute", "emcy", "bus_error"]
+    #: emcy: a drive fault with its EMCY; drive_fault_quiet: the same fault, its EMCY lost (a drive whose EMCY
+    #: producer is disabled, 0x1014 bit 31): only the statusword tells
+    fault: Literal["heartbeat_stop", "tpdo_missing", "sdo_mute", "emcy", "drive_fault_quiet", "bus_error"]
     node: int | None = None
     at_move: int = Field(default=1, ge=1)  # during this move (1-based)
     delay_s: float = Field(default=0.0, ge=0)  # after the move starts (wall time)
