@@ -112,8 +112,10 @@ class PoweredController:
             controller["node"], [(o["index"], o.get("subindex", 0), o.get("type", "real32")) for o in objects]))
         self.network.add_node(self.node)
 
-    def read(self, index: int, subindex: int) -> float:
-        return self.node.sdo[index][subindex].raw
+    def read(self, index: int, subindex: int | None = None) -> float:
+        """An entry of a record or an array, or (``subindex`` None) a plain variable."""
+        entry = self.node.sdo[index]
+        return (entry if subindex is None else entry[subindex]).raw
 
     def write(self, index: int, subindex: int, value: float) -> None:
         self.node.sdo[index][subindex].raw = value

@@ -443,3 +443,22 @@ def test_without_a_file_or_objects_the_tcp_reads_as_the_flange_and_the_file_mode
     file = _writeback(mode="file", path=str(path), node=None, objects=[])
     assert np.allclose(file.read().translation_m, 0.0)  # nothing written yet
     assert file.describe() == f"written to {path} for the controller to load"
+
+
+def test_a_controller_whose_tcp_objects_are_plain_variables_is_written_and_read_back(tmp_path):
+    """Objects 0x2300–0x2302 are single variables (no sub-indices), as many controllers define them: they are
+    addressed as such, not as sub-index 0 of a record."""
+    plain = [{"axis": a, "index": 0x2300 + k, "type": "real32"} for k, a in enumerate(("x_mm", "y_mm", "z_mm"))]
+    path = write_config(tmp_path, {"robot": {"write_back": {"objects": plain},
+                                             "simulate": {"controller": {"objects": plain}}}})
+    c = Cell(path, rig=False)
+    try:
+        back = c.robot.write_tcp(pose_from_mm_rpy([1.5, -2.0, 182.0], [0, 0, 0]))
+        assert np.allclose(back.translation_m, [0.0015, -0.002, 0.182], atol=1e-7)
+    finally:
+        c.close()
+    ctl = _power_cycled(path)
+    try:
+        assert np.allclose([ctl.read(0x2300 + k) for k in range(3)], [1.5, -2.0, 182.0], atol=1e-4)
+    finally:
+        ctl.close()
