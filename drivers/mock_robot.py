@@ -23,7 +23,7 @@ from pydantic import Field
 
 from app.capture import write_json_atomic
 from app.errors import DeviceFault, InputError
-from app.geometry import MM, Pose, pose_from_mm_rotvec
+from app.geometry import MM, Pose, pose_from_mm_rotvec, rotvec_to_matrix
 from app.kinematics import build_model
 from app.motion_timing import trapezoid_duration
 from drivers.base import AdapterContext, Clock, JointReading, RobotAdapter, SimClock
@@ -47,6 +47,7 @@ class MockRobotSettings(RobotSettings):
     realtime_factor: float = Field(default=0.0, ge=0, le=1)  # > 0: also wait this share of cell time (demos)
     event_log: str | None = None  # append what the controller was told (connect, move, stop, ...) to this file
     readback_error_mm: tuple[float, float, float] | None = None  # a controller that keeps a TCP off by this
+    readback_error_deg: float | None = None  # a controller that keeps the TCP's rotation turned by this about z
     interrupt_at_move: int | None = None  # Ctrl-C lands in the middle of this move (1-based), for tests
 
     def identity(self) -> str:
@@ -181,6 +182,9 @@ class MockRobot(RobotAdapter):
         kept = tcp
         if self.settings.readback_error_mm is not None:  # a controller that rounds or mangles what it is sent
             kept = Pose(tcp.rotation, tcp.translation_m + np.asarray(self.settings.readback_error_mm) * MM)
+        if self.settings.readback_error_deg is not None:
+            turn = rotvec_to_matrix([0.0, 0.0, np.radians(self.settings.readback_error_deg)])
+            kept = Pose(kept.rotation @ turn, kept.translation_m)
         state = {**self._state, "active_tcp": kept.to_mm_rotvec(), "active_tool": self._tool_name,
                  "tools": {**self._state.get("tools", {}), self._tool_name: kept.to_mm_rotvec()}}
         try:

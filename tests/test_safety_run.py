@@ -258,6 +258,19 @@ def test_a_controller_that_keeps_another_tcp_is_a_fault(logged_cell, error_mm):
         np.testing.assert_allclose(np.array(values, float), truth, atol=0.5e-4 + 1e-6)
 
 
+
+@pytest.mark.parametrize(("error_deg", "accepted"), [(0.01, False), (0.00003, True)])  # 1.7e-4 rad; 5e-7 rad
+def test_a_controller_that_keeps_another_rotation_is_a_fault(logged_cell, error_deg, accepted):
+    """The position read back exactly, the rotation turned: beyond a microradian it is not the TCP written."""
+    loaded, log = logged_cell({"robot": {"readback_error_deg": error_deg}})
+    out = calibrate(loaded)
+    if accepted:
+        assert out.exit_code == 0 and out.written, out.message
+        return
+    assert out.exit_code == 5 and out.status == "fault" and "read back" in out.message, out.message
+    assert not out.written and after(log, "write_tcp") == ["stop", "close"]
+
+
 def test_a_read_back_within_a_micrometre_is_accepted(logged_cell):
     loaded, log = logged_cell({"robot": {"readback_error_mm": [0.0005, 0.0, -0.0005]}})
     out = calibrate(loaded)
