@@ -53,7 +53,7 @@ gates:
   max_residual_rms_s: 5.0e-6
   max_rejected_fraction: 0.25
   max_holdout_error_mm: 1.0
-  # tools of two or three emitters (tool frames) also gate their axis and roll, 1σ:
+  # tools of two or three emitters (tool frames) also gate their axis and roll (one sigma):
   # max_axis_sigma_deg: 0.5
   # max_roll_sigma_deg: 1.0
 

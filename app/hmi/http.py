@@ -16,6 +16,7 @@ Abort has a second way in that no HTTP client can touch: ``app.abort_channel``.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -75,6 +76,9 @@ class GuardedServer(TcpWSGIServer):
         self.stopping.set()
         self.closed = True
         self.task_dispatcher.shutdown(cancel_pending=True, timeout=CLOSE_WAIT_S)
+        for ch in list(self.active_channels.values()):  # every client connection too, not only the listener
+            with contextlib.suppress(OSError):
+                ch.close()
         super().close()
 
     def pull_trigger(self):
