@@ -256,15 +256,27 @@ def _sees_trouble(robot: URRobot) -> bool:
 def test_a_stalled_controller_is_a_fault_not_an_arm_at_rest(cell):
     fake, robot, _, _, _ = cell
     robot.read_joints()
-    fake.pause()  # SIGSTOP: the sockets stay open, nothing arrives
+    fake.pause()  # SIGSTOP: the sockets stay open, nothing new arrives
+    paused = time.monotonic()
+    seen: list[tuple[float, DeviceFault]] = []
+
+    def sees_the_stall() -> bool:
+        try:
+            robot.check()
+        except DeviceFault as exc:
+            seen.append((time.monotonic(), exc))
+            return True
+        return False
+
     try:
         robot.check()  # the last state that arrived: nothing wrong in it
+        # states the fake sent before it stopped may still be in the socket, read late on a busy machine:
+        # silence counts from the last new state the adapter saw, so wait for the fault rather than the clock
+        until(sees_the_stall, "a check to report the stall", timeout=robot.settings.stall_timeout_s + 10)
+        raised_at, fault = seen[0]
+        assert "stopped sending its state" in str(fault)
+        assert raised_at - paused > robot.settings.stall_timeout_s  # never before the silence is long enough
         stalled_at = _timestamp(robot)
-        seen = time.monotonic()
-        until(lambda: time.monotonic() > seen + robot.settings.stall_timeout_s + 0.05,
-              "the controller to have been silent for longer than stall_timeout_s")  # the stimulus is time
-        with pytest.raises(DeviceFault, match="stopped sending its state"):
-            robot.check()  # the first check after that says so
     finally:
         fake.resume()
     until(lambda: _timestamp(robot) != stalled_at, "fresh state from the controller again")
