@@ -4,6 +4,10 @@
 they kill the process with the arm still moving. Inside ``stop_on_signals`` they raise ``Terminated`` in
 the main thread instead, which the run handles like ``KeyboardInterrupt``: stop the robot first, save,
 record, and exit 128 + the signal number (143, 129; Ctrl-C is 130).
+
+SIGINT is made a stop explicitly too: a process started in the background by a non-interactive shell
+(``tcpcal verify &`` in a script, some service wrappers) inherits SIGINT ignored, and Python then leaves
+it ignored; an arm that moves must stop for every stop request that reaches its process.
 """
 
 from __future__ import annotations
@@ -35,11 +39,13 @@ def _raise(signum: int, _frame) -> None:
 
 @contextlib.contextmanager
 def stop_on_signals() -> Iterator[None]:
-    """SIGTERM and SIGHUP raise ``Terminated`` while inside (main thread only; elsewhere a no-op)."""
+    """SIGTERM and SIGHUP raise ``Terminated`` and SIGINT ``KeyboardInterrupt`` while inside, whatever the
+    process inherited (main thread only; elsewhere a no-op)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     old = {s: signal.signal(s, _raise) for s in TERMINATING}
+    old[signal.SIGINT] = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         yield
     finally:

@@ -18,11 +18,16 @@ from tests.conftest import ROOT
 EXPECTED = {signal.SIGTERM: 143, signal.SIGHUP: 129, signal.SIGINT: 130}
 
 
-def _signal_mid_move(make_config, tmp_path, command: str, sig: signal.Signals, move: int):
+def _signal_mid_move(make_config, tmp_path, command: str, sig: signal.Signals, move: int, *,
+                     shell_ignores: str | None = None):
+    """``shell_ignores``: start tcpcal as a shell does after ``trap '' SIGNAL`` (a background job of a
+    non-interactive shell starts with SIGINT ignored so)."""
     log = tmp_path / "robot.log"
     path = make_config({"robot": {"hang_at_move": move, "event_log": str(log)}})
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", command, "--config", str(path)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    cmd = [sys.executable, "-m", "app.cli", command, "--config", str(path)]
+    if shell_ignores:
+        cmd = ["sh", "-c", f"trap '' {shell_ignores}; exec \"$@\"", "sh", *cmd]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_prefix(log, f"move {move} ", proc)
         proc.send_signal(sig)
@@ -57,6 +62,15 @@ def test_a_signal_mid_move_stops_the_arm_first_records_and_exits_128_plus_n(make
     if sig != signal.SIGINT:
         assert f"terminated by {sig.name}" in run.message
     assert run.capture_file and Path(run.capture_file).exists()
+
+
+def test_sigint_stops_a_run_that_inherited_it_ignored(make_config, tmp_path):
+    """Python leaves an inherited ignored SIGINT ignored; tcpcal makes it a stop while it holds the arm."""
+    proc, events, _ = _signal_mid_move(make_config, tmp_path, "calibrate", signal.SIGINT, move=4,
+                                       shell_ignores="INT")
+    assert proc.returncode == 130, proc.stderr.read()
+    after = events[events.index(next(e for e in events if e.startswith("move 4 "))) + 1:]
+    assert after[:2] == ["stop", "close"], events
 
 
 def test_sigterm_stops_a_verify_too(make_config, tmp_path):

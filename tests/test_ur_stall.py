@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -31,6 +32,9 @@ from tests.ur_fixtures import (
 
 pytestmark = pytest.mark.timeout(150)
 RUN_BOUND_S = 60.0  # liveness: a stalled run ends within seconds; this only catches a hang
+#: a stall that outlasts the call it stops (cell_config's call_timeout_s is 3 s) by a margin a loaded
+#: machine's late timer cannot eat
+PAST_CALL_TIMEOUT_S = 4.5
 
 
 def _finish(proc, timeout: float = RUN_BOUND_S) -> tuple[int, str]:
@@ -54,7 +58,7 @@ def _controller_settled(fake: FakeUR) -> dict:
     ("script", 3.0, 5, "began to reconnect"),  # during connect: the control script has just arrived
     ("movej:3", 1.6, 5, "UR 127"),  # mid-move: past stall_timeout_s and the watchdog, short of ur_rtde's 2.5 s
     ("movej:3", None, 5, "UR 127"),  # never resumed while tcpcal runs (longer than ur_rtde's own 2.5 s)
-    ("set_tcp", 3.0, 5, "may hold the new TCP or the previous one"),  # during the TCP write
+    ("set_tcp", PAST_CALL_TIMEOUT_S, 5, "may hold the new TCP or the previous one"),  # during the TCP write
 ])
 def test_a_stalled_controller_ends_the_run_cleanly(tmp_path, event, stall_s, code, message):
     host = free_loopback()
@@ -95,20 +99,27 @@ def test_a_stall_while_closing_ends_cleanly_with_a_warning(tmp_path):
     try:
         fake.stall_at("stop_script")
         proc = subprocess.Popen([PYTHON, "-m", "app.cli", "poses", "--config", str(config), "--json"],
-                                cwd=str(tmp_path), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                cwd=str(tmp_path), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 text=True)
+        err: list[str] = []
+        reader = threading.Thread(target=lambda: err.extend(proc.stderr), daemon=True)
+        reader.start()
         try:
             until(fake.stalled, "the fake to stall at the control script's end", timeout=60)
-            time.sleep(3.0)  # the stimulus
+            # the controller stays frozen until tcpcal has given up on the call, however late its timer runs
+            until(lambda: any("could not end ur_rtde's control script" in line for line in err),
+                  "tcpcal's warning that the control script's end did not answer", timeout=RUN_BOUND_S)
             fake.resume()
-            got, err = _finish(proc)
+            got = proc.wait(timeout=RUN_BOUND_S)
+            reader.join(timeout=RUN_BOUND_S)
         finally:
             fake.resume()
             if proc.poll() is None:
                 proc.kill()
-        _clean(got, err)
-        assert got == 0, err  # the plan was made; ending the control script is the watchdog's job now
-        assert "could not end ur_rtde's control script" in err  # one warning line
+        text = "".join(err)
+        _clean(got, text)
+        assert got == 0, text  # the plan was made; ending the control script is the watchdog's job now
+        assert sum("could not end ur_rtde's control script" in line for line in err) == 1, text  # one warning line
         assert _controller_settled(fake)["counts"]["scripts"] == 1
     finally:
         fake.stop()

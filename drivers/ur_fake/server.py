@@ -379,12 +379,15 @@ class FakeUR:
                 if len(words) == 4 and words[2] == "at_move":
                     with self.ctl.lock:
                         self.ctl.faults[words[1]] = self.ctl.counts["movej"] + int(words[3])
-                else:
+                elif words[1] == "vanish":  # the process ends inside inject: the answer goes first
                     f.write(json.dumps(reply) + "\n")
                     f.flush()
                     with self.ctl.lock:
                         self.ctl.inject(words[1])
                     continue
+                else:  # answered once it has happened: a test's next step sees the fault (or its reset)
+                    with self.ctl.lock:
+                        self.ctl.inject(words[1])
             else:
                 reply = {"ok": False, "error": f"unknown command {line.strip()!r}"}
             f.write(json.dumps(reply) + "\n")
