@@ -4,6 +4,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 STAMP_TEST := $(VENV)/.installed-test
+# Most of the suite's time is waiting on simulated cell time (moves, stalls, timeouts) in subprocesses:
+# four workers on two cores overlap those waits (3 min 20 s, against 5 min with two).
+TEST_WORKERS ?= 4
 
 .PHONY: run test lint bench clean
 
@@ -25,7 +28,7 @@ run: $(STAMP)
 test: $(STAMP_TEST)
 	scripts/ensure-chromium.sh
 	$(BIN)/ruff check app drivers tests scripts
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) -q
 
 lint: $(STAMP_TEST)
 	$(BIN)/ruff check app drivers tests scripts
