@@ -6,6 +6,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import pytest
 
 from app.config import load_config
 from app.history import list_runs
+from app.signals import ALL_STOPS, TERMINATING, shielded, stop_on_signals
 from tests.conftest import ROOT
 
 EXPECTED = {signal.SIGTERM: 143, signal.SIGHUP: 129, signal.SIGINT: 130}
@@ -103,3 +105,19 @@ def test_tcpcal_abort_from_another_shell_stops_a_cli_run(make_config, tmp_path, 
     assert run.status == "interrupted"
     idle = cli("abort", "--config", str(path))  # nothing holds the arm any more
     assert idle.returncode == 0 and "no run is in progress" in idle.stderr
+
+
+def test_a_stop_request_counts_again_once_the_stop_and_its_cleanup_are_done():
+    """``shielded`` ignores a second signal only while a stop runs (a Ctrl-C on the return to the start pose
+    after a fault must stop the arm again); ``stop_on_signals`` gives back what the process had."""
+    assert threading.current_thread() is threading.main_thread()  # where the CLI runs, and where signals land
+    before = {s: signal.getsignal(s) for s in ALL_STOPS}
+    with stop_on_signals():
+        inside = {s: signal.getsignal(s) for s in ALL_STOPS}
+        seen: dict = {}
+        shielded(lambda: seen.update({s: signal.getsignal(s) for s in ALL_STOPS}))
+        assert seen == dict.fromkeys(ALL_STOPS, signal.SIG_IGN)
+        assert {s: signal.getsignal(s) for s in ALL_STOPS} == inside  # the stops count again
+        assert inside[signal.SIGINT] is signal.default_int_handler
+        assert all(inside[s] is not before[s] for s in TERMINATING)
+    assert {s: signal.getsignal(s) for s in ALL_STOPS} == before
