@@ -91,8 +91,13 @@ def test_a_stalled_controller_ends_the_run_cleanly(tmp_path, event, stall_s, cod
         fake.stop()
 
 
-def test_a_stall_while_closing_ends_cleanly_with_a_warning(tmp_path):
-    """``tcpcal poses`` connects, reads and closes: the control script's end is what stalls."""
+def test_a_stall_while_closing_ends_cleanly(tmp_path):
+    """``tcpcal poses`` connects, reads and closes: the control script's end is what stalls.
+
+    The controller stalls as it takes the stop. ur_rtde either sees the link go silent first (tcpcal then
+    warns that the watchdog ends the script) or returns from stopScript first (seen on a loaded machine:
+    the command was delivered, and the script ends as the controller comes back); either way tcpcal ends
+    cleanly at once, never reconnects, and the script ends."""
     host = free_loopback()
     config = cell_config(tmp_path, host)
     fake = FakeUR(host, config)
@@ -106,9 +111,10 @@ def test_a_stall_while_closing_ends_cleanly_with_a_warning(tmp_path):
         reader.start()
         try:
             until(fake.stalled, "the fake to stall at the control script's end", timeout=60)
-            # the controller stays frozen until tcpcal has given up on the call, however late its timer runs
-            until(lambda: any("could not end ur_rtde's control script" in line for line in err),
-                  "tcpcal's warning that the control script's end did not answer", timeout=RUN_BOUND_S)
+            # frozen until tcpcal has given up on the call or ended, however late its timers run
+            until(lambda: proc.poll() is not None or any("could not end ur_rtde's control script" in line
+                                                          for line in err),
+                  "tcpcal's warning or its end", timeout=RUN_BOUND_S)
             fake.resume()
             got = proc.wait(timeout=RUN_BOUND_S)
             reader.join(timeout=RUN_BOUND_S)
@@ -119,8 +125,11 @@ def test_a_stall_while_closing_ends_cleanly_with_a_warning(tmp_path):
         text = "".join(err)
         _clean(got, text)
         assert got == 0, text  # the plan was made; ending the control script is the watchdog's job now
-        assert sum("could not end ur_rtde's control script" in line for line in err) == 1, text  # one warning line
-        assert _controller_settled(fake)["counts"]["scripts"] == 1
+        assert len(err) <= 1, text  # at most the one warning line
+        if err:
+            assert "could not end ur_rtde's control script" in text and "its watchdog stops it" in text, text
+        state = _controller_settled(fake)  # the script ended: by the stop it took, or by the watchdog
+        assert state["counts"]["scripts"] == 1 and state["counts"]["stop_script"] == 1
     finally:
         fake.stop()
 
