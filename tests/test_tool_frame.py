@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 from synthetic import TORCH_MM, TRIPLE_MM, tool_model
@@ -44,6 +44,7 @@ def test_the_spec_frame_from_three_emitters() -> None:
 
 @FAST
 @given(ref=rotvecs, shift=shifts)
+@example(ref=np.array([0.0, 7.152557373046875e-08, 0.0]), shift=np.zeros((3, 3)))  # a turn of 7e-8 rad (CI found it)
 def test_without_x_toward_the_reference_turns_by_the_smallest_rotation(ref, shift) -> None:
     tool = tool_model(TORCH_MM, tcp_offset_mm=(3, -2, 12))
     pts = np.array(list(TORCH_MM.values())) * MM + shift[:2]
@@ -55,7 +56,9 @@ def test_without_x_toward_the_reference_turns_by_the_smallest_rotation(ref, shif
     # The turn is about an axis perpendicular to both z axes, by the angle between them: the smallest one.
     expected, _ = Rotation.align_vectors([z], [current[:, 2]])
     np.testing.assert_allclose(turn.as_matrix(), expected.as_matrix(), atol=1e-9)
-    assert turn.magnitude() == pytest.approx(np.arccos(np.clip(z @ current[:, 2], -1, 1)), abs=1e-9)
+    # the angle between them by atan2 (arccos of a dot product near 1 is off by ~1e-8 rad for tiny turns)
+    between = np.arctan2(np.linalg.norm(np.cross(z, current[:, 2])), z @ current[:, 2])
+    assert turn.magnitude() == pytest.approx(between, abs=1e-9)
     pose = pose_to_write(pts, tool, current)
     np.testing.assert_allclose(pose.translation_m, pts[0] + r @ np.array([3, -2, 12]) * MM, atol=1e-12)
 
