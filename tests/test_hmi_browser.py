@@ -222,7 +222,10 @@ def test_each_ending_has_its_own_banner_and_abort_tells_the_truth(browser, make_
         for decision, want in (("#accept", "Written"), ("#reject", "Rejected")):
             page.click("#calibrate")
             page.click("#confirm-start")
-            expect(page.locator("#banner-title")).to_have_text("Your decision", timeout=30_000)
+            try:
+                expect(page.locator("#banner-title")).to_have_text("Your decision", timeout=30_000)
+            except AssertionError as exc:  # say what the run itself reported, not only what the screen showed
+                raise AssertionError(f"{exc}\nthe run: {ok.service.state()['current']}") from None
             page.click(decision)
             expect(page.locator("#banner-title")).to_have_text(want, timeout=30_000)
             looks[want] = _banner(page)
