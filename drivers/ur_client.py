@@ -106,6 +106,9 @@ class ClientHost:
                         self._cond.notify_all()
         except (EOFError, OSError):
             pass
+        except TypeError:  # kill() closed the connection under this read (multiprocessing then reads from None)
+            if not conn.closed:
+                raise
         code = self._reap()
         if code == EXIT_RECONNECT and why == "the ur_rtde host process ended":
             why = "the controller link was lost and ur_rtde began to reconnect"

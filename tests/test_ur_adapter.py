@@ -479,6 +479,8 @@ def test_connect_refuses_a_controller_it_cannot_drive(cell, fault, message):
 def test_a_snippet_write_reaches_the_programs_that_include_it(cell):
     fake, robot, config, tmp, _ = cell
     robot.close()
+    # an installation that does not include the file, whatever an earlier test on this fake loaded
+    assert fake.dashboard("load installation default.installation") == ["Loading installation: default.installation"]
     snippet = URRobot(_settings(config, tcp_write="installation"), AdapterContext(WallClock()))  # no installation
     snippet.connect()
     try:
