@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 STAMP_TEST := $(VENV)/.installed-test
 # Most of the suite's time is waiting on simulated cell time (moves, stalls, timeouts) in subprocesses:
-# four workers on two cores overlap those waits (3 min 20 s, against 5 min with two).
+# four workers on two cores overlap those waits (pytest took 226-296 s, against 287-315 s with two).
 TEST_WORKERS ?= 4
 
 .PHONY: run test lint bench clean
